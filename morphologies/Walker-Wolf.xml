@@ -1,0 +1,103 @@
+<!-- Walker-Wolf: a planar four-legged body (torso + four legs of thigh/leg/foot; the right pair at
+     y = +0.1, the left pair at y = -0.1), 12 actuated hinges, gear 100.
+     Leg joints carry springs (stiffness, springref 0) so the default pose is a passive stance. -->
+<mujoco model="Walker-Wolf">
+  <compiler angle="degree" inertiafromgeom="true"/>
+  <option timestep="0.002" integrator="RK4"/>
+
+  <default>
+    <joint type="hinge" axis="0 1 0" limited="true" armature="0.1" damping="3" stiffness="150"/>
+    <geom type="capsule" density="1000" contype="1" conaffinity="0" condim="3"
+          friction="0.9 0.1 0.1" size="0.046" rgba="0.5 0.5 0.55 1"/>
+    <motor ctrllimited="true" ctrlrange="-1 1" gear="100"/>
+    <default class="foot">
+      <geom friction="2.0 0.1 0.1" rgba="0.3 0.3 0.3 1"/>
+    </default>
+  </default>
+
+  <worldbody>
+    <light name="sun" pos="0 0 3" dir="0 0 -1" directional="true" diffuse="0.8 0.8 0.8"/>
+    <geom name="floor" type="plane" size="50 50 0.1" contype="1" conaffinity="1"
+          friction="1.0 0.1 0.1" rgba="0.7 0.75 0.8 1"/>
+
+    <body name="torso" pos="0 0 1.25">
+      <joint name="rootx" type="slide" axis="1 0 0" limited="false" armature="0" damping="0" stiffness="0"/>
+      <joint name="rootz" type="slide" axis="0 0 1" limited="false" armature="0" damping="0" stiffness="0"/>
+      <joint name="rooty" type="hinge" axis="0 1 0" limited="false" armature="0" damping="0" stiffness="0"/>
+      <geom name="torso_geom" fromto="-0.5 0 0 0.5 0 0" size="0.09" density="1000"/>
+      <site name="torso_front" pos="0.5 0 0" size="0.02"/>
+      <site name="torso_back" pos="-0.5 0 0" size="0.02"/>
+
+      <body name="back_right_thigh_body" pos="-0.5 0.1 0">
+        <joint name="back_right_thigh" range="-60 45" stiffness="240" damping="6"/>
+        <geom name="back_right_thigh_geom" fromto="0 0 0 0.1 0 -0.45" rgba="0.5 0.5 0.55 1"/>
+        <body name="back_right_leg_body" pos="0.1 0 -0.45">
+          <joint name="back_right_leg" range="-45 60" stiffness="180" damping="4.5"/>
+          <geom name="back_right_leg_geom" fromto="0 0 0 -0.15 0 -0.45" rgba="0.5 0.5 0.55 1"/>
+          <body name="back_right_foot_body" pos="-0.15 0 -0.45">
+            <joint name="back_right_foot" range="-45 45" stiffness="120" damping="3"/>
+            <geom name="back_right_foot_geom" class="foot" fromto="0 0 0 0.05 0 -0.3"/>
+            <site name="back_right_foot_tip" pos="0.05 0 -0.346" size="0.01"/>
+          </body>
+        </body>
+      </body>
+
+      <body name="back_left_thigh_body" pos="-0.5 -0.1 0">
+        <joint name="back_left_thigh" range="-60 45" stiffness="240" damping="6"/>
+        <geom name="back_left_thigh_geom" fromto="0 0 0 0.1 0 -0.45" rgba="0.38 0.38 0.42 1"/>
+        <body name="back_left_leg_body" pos="0.1 0 -0.45">
+          <joint name="back_left_leg" range="-45 60" stiffness="180" damping="4.5"/>
+          <geom name="back_left_leg_geom" fromto="0 0 0 -0.15 0 -0.45" rgba="0.38 0.38 0.42 1"/>
+          <body name="back_left_foot_body" pos="-0.15 0 -0.45">
+            <joint name="back_left_foot" range="-45 45" stiffness="120" damping="3"/>
+            <geom name="back_left_foot_geom" class="foot" fromto="0 0 0 0.05 0 -0.3"/>
+            <site name="back_left_foot_tip" pos="0.05 0 -0.346" size="0.01"/>
+          </body>
+        </body>
+      </body>
+
+      <body name="front_right_thigh_body" pos="0.5 0.1 0">
+        <joint name="front_right_thigh" range="-60 45" stiffness="180" damping="4.5"/>
+        <geom name="front_right_thigh_geom" fromto="0 0 0 -0.05 0 -0.45" rgba="0.5 0.5 0.55 1"/>
+        <body name="front_right_leg_body" pos="-0.05 0 -0.45">
+          <joint name="front_right_leg" range="-60 45" stiffness="120" damping="3"/>
+          <geom name="front_right_leg_geom" fromto="0 0 0 0.05 0 -0.45" rgba="0.5 0.5 0.55 1"/>
+          <body name="front_right_foot_body" pos="0.05 0 -0.45">
+            <joint name="front_right_foot" range="-45 45" stiffness="60" damping="1.5"/>
+            <geom name="front_right_foot_geom" class="foot" fromto="0 0 0 0.05 0 -0.3"/>
+            <site name="front_right_foot_tip" pos="0.05 0 -0.346" size="0.01"/>
+          </body>
+        </body>
+      </body>
+
+      <body name="front_left_thigh_body" pos="0.5 -0.1 0">
+        <joint name="front_left_thigh" range="-60 45" stiffness="180" damping="4.5"/>
+        <geom name="front_left_thigh_geom" fromto="0 0 0 -0.05 0 -0.45" rgba="0.38 0.38 0.42 1"/>
+        <body name="front_left_leg_body" pos="-0.05 0 -0.45">
+          <joint name="front_left_leg" range="-60 45" stiffness="120" damping="3"/>
+          <geom name="front_left_leg_geom" fromto="0 0 0 0.05 0 -0.45" rgba="0.38 0.38 0.42 1"/>
+          <body name="front_left_foot_body" pos="0.05 0 -0.45">
+            <joint name="front_left_foot" range="-45 45" stiffness="60" damping="1.5"/>
+            <geom name="front_left_foot_geom" class="foot" fromto="0 0 0 0.05 0 -0.3"/>
+            <site name="front_left_foot_tip" pos="0.05 0 -0.346" size="0.01"/>
+          </body>
+        </body>
+      </body>
+    </body>
+  </worldbody>
+
+  <actuator>
+    <motor name="back_right_thigh" joint="back_right_thigh"/>
+    <motor name="back_right_leg" joint="back_right_leg"/>
+    <motor name="back_right_foot" joint="back_right_foot"/>
+    <motor name="back_left_thigh" joint="back_left_thigh"/>
+    <motor name="back_left_leg" joint="back_left_leg"/>
+    <motor name="back_left_foot" joint="back_left_foot"/>
+    <motor name="front_right_thigh" joint="front_right_thigh"/>
+    <motor name="front_right_leg" joint="front_right_leg"/>
+    <motor name="front_right_foot" joint="front_right_foot"/>
+    <motor name="front_left_thigh" joint="front_left_thigh"/>
+    <motor name="front_left_leg" joint="front_left_leg"/>
+    <motor name="front_left_foot" joint="front_left_foot"/>
+  </actuator>
+</mujoco>

@@ -1,0 +1,213 @@
+"""A gymnasium environment for any planar (or free-floating) MJCF body, laid out by its Morphology.
+
+The observation is the flat vector of :attr:`Morphology.obs_layout` (root: height, orientation and
+root velocities; each actuated joint: qpos, qvel; velocities clipped to ±10), the action is one
+value in [-1, 1] per actuator, and the reward is forward velocity + alive bonus − control cost.
+
+Written directly on ``mujoco`` rather than on gymnasium's ``MujocoEnv``: one ``mj_step(nstep=frame_skip)``
+call and one index gather per step keep the environment close to raw simulator speed
+(``tools/bench_envs.py`` measures the ratio), and ``mass_scale``/``strength_scale`` edit the compiled model.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import mujoco
+import numpy as np
+
+from mtnerve.morphology import QVEL_CLIP, Morphology, MorphologyError
+from mtnerve.walkers import WALKER_SPECS, TerminationRule, is_unhealthy
+
+
+class WalkerEnv(gym.Env):
+    """Locomotion on one body. Give ``walker`` (one of :data:`mtnerve.WALKERS`) or ``xml_file``.
+
+    Args:
+        walker: name of one of the five bundled walkers; sets the file and the task constants.
+        xml_file: any MJCF body (used when ``walker`` is None).
+        frame_skip: physics steps per control step (4 → dt = 0.008 s at timestep 0.002).
+        ctrl_cost: weight ``c`` of ``c·‖a‖²``; default from the walker's spec, else 1e-3.
+        alive_bonus: reward per step while healthy.
+        reset_noise, reset_noise_kind: see :class:`mtnerve.walkers.WalkerSpec`.
+        termination: a :class:`TerminationRule` (or its fields as a dict); for a user's body the default
+            ends an episode only on a non-finite state.
+        mass_scale: multiplies every body's mass and inertia.
+        strength_scale: multiplies every actuator's gear.
+        body_nodes: build the Morphology with body nodes.
+        render_mode: ``"rgb_array"`` or None.
+    """
+
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 125}
+
+    def __init__(
+        self,
+        walker: str | None = None,
+        xml_file: str | Path | None = None,
+        *,
+        frame_skip: int = 4,
+        ctrl_cost: float | None = None,
+        alive_bonus: float = 1.0,
+        reset_noise: float | None = None,
+        reset_noise_kind: str | None = None,
+        termination: TerminationRule | dict | None = None,
+        mass_scale: float = 1.0,
+        strength_scale: float = 1.0,
+        body_nodes: bool = False,
+        render_mode: str | None = None,
+        width: int = 480,
+        height: int = 360,
+    ) -> None:
+        if walker is not None:
+            if walker not in WALKER_SPECS:
+                raise ValueError(f"unknown walker {walker!r}; choose one of {list(WALKER_SPECS)}")
+            spec = WALKER_SPECS[walker]
+            xml_file = spec.xml_path
+            ctrl_cost = spec.ctrl_cost if ctrl_cost is None else ctrl_cost
+            reset_noise = spec.reset_noise if reset_noise is None else reset_noise
+            reset_noise_kind = reset_noise_kind or spec.reset_noise_kind
+            termination = spec.termination if termination is None else termination
+            name = walker
+        elif xml_file is None:
+            raise ValueError("WalkerEnv needs walker= (one of the bundled walkers) or xml_file= (any MJCF body)")
+        else:
+            name = Path(xml_file).stem
+        if mass_scale <= 0 or strength_scale <= 0:
+            raise ValueError(f"mass_scale and strength_scale must be positive, got {mass_scale}, {strength_scale}")
+        if render_mode not in (None, "rgb_array"):
+            raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
+        if isinstance(termination, dict):
+            termination = TerminationRule(**termination)
+        self.termination = termination or TerminationRule()
+        self.ctrl_cost_weight = 1e-3 if ctrl_cost is None else float(ctrl_cost)
+        self.alive_bonus = float(alive_bonus)
+        self.reset_noise = 0.005 if reset_noise is None else float(reset_noise)
+        self.reset_noise_kind = reset_noise_kind or "uniform"
+        if self.reset_noise_kind not in ("uniform", "cheetah"):
+            raise ValueError(f"reset_noise_kind must be 'uniform' or 'cheetah', got {self.reset_noise_kind!r}")
+        self.frame_skip = int(frame_skip)
+        self.mass_scale, self.strength_scale = float(mass_scale), float(strength_scale)
+
+        # Morphology.from_xml checks the file and gives clear errors before we touch the model.
+        self.morphology = Morphology.from_xml(xml_file, body_nodes=body_nodes, name=name)
+        self.model = mujoco.MjModel.from_xml_path(str(xml_file))
+        self.data = mujoco.MjData(self.model)
+        if self.morphology.root_x_qpos is None:
+            raise MorphologyError(f"{xml_file}: the root has no forward (x) translation, so there is no forward reward")
+        self._scale_model(self.mass_scale, self.strength_scale)
+
+        self.dt = self.model.opt.timestep * self.frame_skip
+        self._root_body = self.morphology.nodes[0].body_id
+        self._state_index = self.morphology.obs_state_index
+        self._vel_entries = np.flatnonzero(self.morphology.obs_is_vel)
+        self.init_qpos = self.model.qpos0.copy()
+        self.init_qvel = np.zeros(self.model.nv)
+        self._x_start = 0.0
+
+        obs_dim = self.morphology.obs_dim
+        self.observation_space = gym.spaces.Box(-np.inf, np.inf, shape=(obs_dim,), dtype=np.float32)
+        low, high = self.model.actuator_ctrlrange.T.astype(np.float32)
+        limited = self.model.actuator_ctrllimited.astype(bool)
+        low, high = np.where(limited, low, -1.0).astype(np.float32), np.where(limited, high, 1.0).astype(np.float32)
+        self.action_space = gym.spaces.Box(low, high, dtype=np.float32)
+        self.render_mode = render_mode
+        self._render_size = (height, width)
+        self._renderer: mujoco.Renderer | None = None
+
+    # ------------------------------------------------------------------ model edits
+    def _scale_model(self, mass_scale: float, strength_scale: float) -> None:
+        self.model.body_mass[1:] *= mass_scale
+        self.model.body_inertia[1:] *= mass_scale
+        self.model.actuator_gear[:, 0] *= strength_scale
+        mujoco.mj_setConst(self.model, self.data)
+
+    # ------------------------------------------------------------------ accessors (dm_control style)
+    def torso_x(self) -> float:
+        return float(self.data.qpos[self.morphology.root_x_qpos])
+
+    def torso_height(self) -> float:
+        return float(self.data.xpos[self._root_body, 2])
+
+    def total_mass(self) -> float:
+        return float(self.model.body_mass.sum())
+
+    def _obs(self) -> np.ndarray:
+        state = np.concatenate([self.data.qpos, self.data.qvel])
+        obs = state[self._state_index]
+        obs[self._vel_entries] = np.clip(obs[self._vel_entries], -QVEL_CLIP, QVEL_CLIP)
+        return obs.astype(np.float32)
+
+    def is_healthy(self) -> bool:
+        return not is_unhealthy(self.termination, self.model, self.data, self._root_body, self.morphology.pitch_qpos)
+
+    # ------------------------------------------------------------------ gymnasium API
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
+        super().reset(seed=seed)
+        n, rng = self.reset_noise, self.np_random
+        mujoco.mj_resetData(self.model, self.data)
+        self.data.qpos[:] = self.init_qpos + rng.uniform(-n, n, self.model.nq)
+        if self.reset_noise_kind == "uniform":
+            self.data.qvel[:] = self.init_qvel + rng.uniform(-n, n, self.model.nv)
+        else:
+            self.data.qvel[:] = self.init_qvel + n * rng.standard_normal(self.model.nv)
+        mujoco.mj_forward(self.model, self.data)
+        self._x_start = self.torso_x()
+        return self._obs(), {"x_position": self._x_start, "distance": 0.0}
+
+    def step(self, action):
+        action = np.asarray(action, dtype=np.float64)
+        if action.shape != self.action_space.shape:
+            raise ValueError(f"action has shape {action.shape}, expected {self.action_space.shape}")
+        x_before = self.torso_x()
+        self.data.ctrl[:] = action
+        mujoco.mj_step(self.model, self.data, nstep=self.frame_skip)
+        x_after = self.torso_x()
+
+        forward = (x_after - x_before) / self.dt
+        healthy = self.is_healthy()
+        alive = self.alive_bonus if healthy else 0.0
+        ctrl = -self.ctrl_cost_weight * float(np.dot(action, action))
+        reward = forward + alive + ctrl
+        info = {
+            "reward_forward": forward,
+            "reward_alive": alive,
+            "reward_ctrl": ctrl,
+            "x_position": x_after,
+            "x_velocity": forward,
+            "distance": x_after - self._x_start,
+        }
+        return self._obs(), reward, not healthy, False, info
+
+    def render(self):
+        if self.render_mode != "rgb_array":
+            return None
+        if self._renderer is None:
+            h, w = self._render_size
+            self._renderer = mujoco.Renderer(self.model, height=h, width=w)
+            self._camera = mujoco.MjvCamera()
+            self._camera.type = mujoco.mjtCamera.mjCAMERA_TRACKING
+            self._camera.trackbodyid = self._root_body
+            self._camera.distance = 4.0
+            self._camera.elevation = -10.0
+            self._camera.azimuth = 90.0
+        self._renderer.update_scene(self.data, camera=self._camera)
+        return self._renderer.render()
+
+    def close(self) -> None:
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
+
+    def task_description(self) -> dict:
+        """The constants that define this task (for checkpoints and result tables)."""
+        return {
+            "morphology": self.morphology.describe(),
+            "ctrl_cost": self.ctrl_cost_weight,
+            "frame_skip": self.frame_skip,
+            "mass_scale": self.mass_scale,
+            "strength_scale": self.strength_scale,
+            "termination": asdict(self.termination),
+        }

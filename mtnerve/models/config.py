@@ -1,0 +1,52 @@
+"""Typed configuration of every policy/value model (NerveNet, its variants, and the baselines)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+MODEL_KINDS = ("nervenet", "treenet", "mlp", "mlp_sharing", "mlp_aggregation")
+
+
+@dataclass
+class ModelConfig:
+    """Which model, and its sizes. Defaults are NerveNet's (paper Table 4 and its code).
+
+    kind: "nervenet" (GNN on the kinematic tree), "treenet" (the same GNN on a star graph, one step),
+        "mlp" (one 64-64 MLP per body), "mlp_sharing" (per-body input/output layers, shared hidden
+        layers), "mlp_aggregation" (per-element 1×h input vectors summed, shared above).
+    hidden: node state size d of the GNN; hidden width of the MLPs is ``mlp_layers``.
+    propagation_steps: T rounds of message passing (treenet uses 1).
+    message: "mlp" (tanh MLP per edge type) or "attention" (a graph-attention layer per edge type).
+    message_layers: hidden sizes of each message MLP before its output of size d ([] = one linear + tanh).
+    aggregation: "mean", "sum" or "max" over incoming messages.
+    update: "gru" (a GRU cell per node type) or "mlp".
+    input_layers: hidden sizes of the per-node-type input MLP before the state of size d.
+    output: "shared" (one output MLP for every joint) or "per_stem" (one per joint name stem).
+    output_layers: hidden sizes of the output MLP.
+    log_std: "shared" (one scalar for all joints) or "per_stem" (one per joint stem); state-independent.
+    init_log_std: initial value of the log std.
+    value: "mlp" (an MLP per task on the flat observation, NerveNet-MLP), "gnn" (a separate GNN read out
+        at the root, NerveNet-2) or "shared" (the policy GNN read out at the root, NerveNet-1).
+    value_readout: "root" (the root's final state) or "pool" (mean of each node type's states, concatenated).
+    value_layers: hidden sizes of the value MLP (or of the value readout MLP).
+    mlp_layers: hidden sizes of the MLP baselines.
+    body_nodes: build the graphs with body nodes as well as joint nodes.
+    """
+
+    kind: str = "nervenet"
+    hidden: int = 64
+    propagation_steps: int = 4
+    message: str = "mlp"
+    message_layers: list[int] = field(default_factory=list)
+    aggregation: str = "mean"
+    update: str = "gru"
+    input_layers: list[int] = field(default_factory=list)
+    output: str = "shared"
+    output_layers: list[int] = field(default_factory=lambda: [64])
+    log_std: str = "shared"
+    init_log_std: float = 0.0
+    value: str = "mlp"
+    value_readout: str = "root"
+    value_layers: list[int] = field(default_factory=lambda: [64, 64])
+    mlp_layers: list[int] = field(default_factory=lambda: [64, 64])
+    body_nodes: bool = False

@@ -1,0 +1,413 @@
+"""MJCF → morphology graph: the nodes, typed edges, and observation/action layout of a body.
+
+A :class:`Morphology` is read from a compiled ``mujoco.MjModel`` (or an MJCF file) and is the single
+description of a body that the environments, the batched graphs and the policies share: the flat
+observation of an environment is laid out node by node exactly as :attr:`Morphology.obs_layout`
+says, and the action vector is in MuJoCo's actuator order, each entry driving the node named by
+:attr:`Morphology.action_nodes`.
+
+Node 0 is always the root (the torso with its unactuated root joints). Every actuated joint is one
+node of type ``joint``; with ``body_nodes=True`` every body below the root is a node of type ``body``
+as well, placed between the joint that moves it and the joints below it.
+"""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass, field
+from functools import cached_property
+from pathlib import Path
+
+import mujoco
+import numpy as np
+import torch
+
+# Root node features: one fixed vocabulary, so that a planar walker (5 of these) and a free-floating
+# body (11 of these) put the same quantity in the same slot; absent slots are zero.
+# Horizontal positions (x, y) are left out on purpose so the policy is translation invariant.
+ROOT_FEATURES: tuple[str, ...] = (
+    "z", "rot_x", "rot_y", "rot_z", "quat_w", "quat_x", "quat_y", "quat_z",
+    "vel_x", "vel_y", "vel_z", "angvel_x", "angvel_y", "angvel_z",
+)  # fmt: skip
+JOINT_FEATURES: tuple[str, ...] = ("pos", "vel")
+BODY_FEATURES: tuple[str, ...] = ("one",)  # body nodes carry no observation, only a constant
+NODE_FEATURES: dict[str, tuple[str, ...]] = {"root": ROOT_FEATURES, "joint": JOINT_FEATURES, "body": BODY_FEATURES}
+
+QVEL_CLIP = 10.0
+
+# Name stems recognised in joint names, so that joints of the same kind across bodies (every thigh,
+# every foot...) can share an output network or log std.
+KNOWN_STEMS: tuple[str, ...] = (
+    "thigh", "shin", "leg", "foot", "hip", "knee", "ankle", "neck", "tail", "head", "arm",
+    "elbow", "shoulder", "abdomen", "waist", "toe", "wrist", "hand",
+)  # fmt: skip
+_SIDE_WORDS = {"joint", "jnt", "left", "right", "front", "back", "fore", "hind", "rear", "l", "r", "f", "b"}
+
+
+class MorphologyError(ValueError):
+    """A body mtnerve cannot turn into a graph. The message names the file and the reason."""
+
+
+def joint_stem(name: str) -> str:
+    """The kind of a joint from its name: ``"front_left_thigh"`` → ``"thigh"``, ``"bshin"`` → ``"shin"``,
+    ``"hip_4"`` → ``"hip"``; unknown names fall back to their letters without side words."""
+    low = name.lower()
+    hits = [(low.find(s), s) for s in KNOWN_STEMS if s in low]
+    if hits:
+        # "foot" inside "forefoot" and "leg" inside "legs": earliest occurrence, longest on ties.
+        return min(hits, key=lambda h: (h[0], -len(h[1])))[1]
+    tokens = [t for t in re.split(r"[^a-z]+", low) if t and t not in _SIDE_WORDS]
+    return "_".join(tokens) or "joint"
+
+
+@dataclass(frozen=True)
+class Node:
+    """One graph node. ``parent`` is a node index (``-1`` for the root); ids are MuJoCo ids or -1."""
+
+    name: str
+    type: str
+    stem: str
+    parent: int
+    body_id: int
+    joint_id: int = -1
+
+
+@dataclass(frozen=True)
+class ObsSegment:
+    """The slice of the flat observation that belongs to one node.
+
+    ``slots`` are the positions of these features in the node type's feature vocabulary
+    (:data:`NODE_FEATURES`), so ``x[node, slots] = obs[start:stop]``.
+    """
+
+    node: int
+    start: int
+    stop: int
+    feature_names: tuple[str, ...]
+    slots: tuple[int, ...]
+
+
+@dataclass(frozen=True, eq=False)
+class Morphology:
+    """The graph and the observation/action layout of one body. Build with :meth:`from_xml`."""
+
+    name: str
+    source: str
+    nodes: tuple[Node, ...]
+    root_kind: str  # "planar" (slide x, slide z, hinge y), "free", "fixed" or "other"
+    obs_layout: tuple[ObsSegment, ...]
+    action_nodes: tuple[int, ...]  # node index driven by each actuator, in actuator order
+    # Where each flat observation entry comes from in concat(qpos, qvel) (qvel offset by nq).
+    obs_state_index: np.ndarray = field(repr=False)
+    obs_is_vel: np.ndarray = field(repr=False)
+    root_x_qpos: int | None = None  # qpos address of the forward (x) translation, if any
+    pitch_qpos: int | None = None  # qpos address of the root hinge about y, if any
+    body_nodes: bool = False
+
+    # ------------------------------------------------------------------ construction
+    @classmethod
+    def from_xml(cls, path: str | Path, *, body_nodes: bool = False, name: str | None = None) -> "Morphology":
+        """Read any MJCF file. Raises :class:`MorphologyError` naming the file on any problem."""
+        path = Path(path)
+        if not path.is_file():
+            raise MorphologyError(f"{path}: no such MJCF file")
+        try:
+            model = mujoco.MjModel.from_xml_path(str(path))
+        except Exception as exc:  # mujoco raises ValueError with the parser's message
+            raise MorphologyError(f"{path}: MuJoCo cannot compile this file: {exc}") from exc
+        return cls.from_model(model, name=name or path.stem, source=str(path), body_nodes=body_nodes)
+
+    @classmethod
+    def from_model(
+        cls, model: mujoco.MjModel, *, name: str = "body", source: str = "<MjModel>", body_nodes: bool = False
+    ) -> "Morphology":
+        """Read a compiled model. See the module docstring for the graph this builds."""
+
+        def fail(reason: str) -> MorphologyError:
+            return MorphologyError(f"{source}: {reason}")
+
+        if model.nu == 0:
+            raise fail("the model has no actuators, so there is nothing for a policy to drive")
+        actuated: dict[int, int] = {}  # joint id -> actuator id
+        for a in range(model.nu):
+            if model.actuator_trntype[a] != mujoco.mjtTrn.mjTRN_JOINT:
+                trn = mujoco.mjtTrn(model.actuator_trntype[a]).name
+                raise fail(f"actuator {_name(model, 'actuator', a)!r} acts through {trn}; only joint actuators are supported")
+            j = int(model.actuator_trnid[a, 0])
+            if j in actuated:
+                raise fail(f"joint {_name(model, 'joint', j)!r} is driven by more than one actuator")
+            actuated[j] = a
+        for j in range(model.njnt):
+            if model.jnt_type[j] == mujoco.mjtJoint.mjJNT_BALL:
+                raise fail(f"joint {_name(model, 'joint', j)!r} is a ball joint, which is not supported")
+
+        root_body = _find_root_body(model, actuated, fail)
+        root_joints = [j for j in _body_joints(model, root_body) if j not in actuated]
+        for j in range(model.njnt):
+            if j not in actuated and model.jnt_bodyid[j] != root_body:
+                raise fail(f"joint {_name(model, 'joint', j)!r} is neither actuated nor a root joint of the torso")
+        for j in actuated:
+            if model.jnt_type[j] == mujoco.mjtJoint.mjJNT_FREE:
+                raise fail(f"free joint {_name(model, 'joint', j)!r} is actuated, which is not supported")
+
+        # --- nodes, in MuJoCo's depth-first body order
+        nodes: list[Node] = [Node(_name(model, "body", root_body), "root", "root", -1, root_body)]
+        last_node_of_body: dict[int, int] = {root_body: 0}
+        for b in range(root_body, model.nbody):
+            if b != root_body and not _is_descendant(model, b, root_body):
+                continue
+            parent = 0 if b == root_body else last_node_of_body[int(model.body_parentid[b])]
+            for j in _body_joints(model, b):
+                if j in actuated:
+                    jname = _name(model, "joint", j)
+                    nodes.append(Node(jname, "joint", joint_stem(jname), parent, b, j))
+                    parent = len(nodes) - 1
+            if body_nodes and b != root_body:
+                bname = _name(model, "body", b)
+                nodes.append(Node(bname, "body", joint_stem(bname), parent, b))
+                parent = len(nodes) - 1
+            last_node_of_body[b] = parent
+        for j in actuated:
+            if not any(n.joint_id == j for n in nodes):
+                raise fail(f"actuated joint {_name(model, 'joint', j)!r} is not below the root body")
+
+        # --- observation layout: the root's features, then (pos, vel) of each joint node
+        state_index: list[int] = []
+        is_vel: list[bool] = []
+        segments: list[ObsSegment] = []
+        root_names, root_slots, root_src, root_vel, root_kind, root_x, pitch = _root_features(
+            model, root_joints, fail
+        )
+        segments.append(ObsSegment(0, 0, len(root_names), root_names, root_slots))
+        state_index += root_src
+        is_vel += root_vel
+        for k, node in enumerate(nodes):
+            if node.type != "joint":
+                continue
+            start = len(state_index)
+            state_index += [int(model.jnt_qposadr[node.joint_id]), model.nq + int(model.jnt_dofadr[node.joint_id])]
+            is_vel += [False, True]
+            segments.append(ObsSegment(k, start, start + 2, JOINT_FEATURES, (0, 1)))
+
+        node_of_joint = {n.joint_id: k for k, n in enumerate(nodes) if n.type == "joint"}
+        action_nodes = tuple(node_of_joint[int(model.actuator_trnid[a, 0])] for a in range(model.nu))
+        return cls(
+            name=name,
+            source=source,
+            nodes=tuple(nodes),
+            root_kind=root_kind,
+            obs_layout=tuple(segments),
+            action_nodes=action_nodes,
+            obs_state_index=np.asarray(state_index, dtype=np.int64),
+            obs_is_vel=np.asarray(is_vel, dtype=bool),
+            root_x_qpos=root_x,
+            pitch_qpos=pitch,
+            body_nodes=body_nodes,
+        )
+
+    # ------------------------------------------------------------------ sizes and index maps
+    @property
+    def obs_dim(self) -> int:
+        return len(self.obs_state_index)
+
+    @property
+    def act_dim(self) -> int:
+        return len(self.action_nodes)
+
+    @property
+    def node_types(self) -> tuple[str, ...]:
+        """Node types every graph of this kind has (so batches of mixed bodies keep all of them)."""
+        return ("root", "joint", "body") if self.body_nodes else ("root", "joint")
+
+    @property
+    def edge_types(self) -> tuple[tuple[str, str, str], ...]:
+        """Every typed edge a body of this kind can have: parent → child and child → parent."""
+        parents = self.node_types
+        children = [t for t in self.node_types if t != "root"]
+        out: list[tuple[str, str, str]] = []
+        for p in parents:
+            for c in children:
+                out += [(p, "to_child", c), (c, "to_parent", p)]
+        return tuple(out)
+
+    def num_nodes(self, node_type: str) -> int:
+        return len(self.nodes_of_type(node_type))
+
+    def nodes_of_type(self, node_type: str) -> list[int]:
+        """Global node indices of one type; a node's position in this list is its type-local index."""
+        return [k for k, n in enumerate(self.nodes) if n.type == node_type]
+
+    @cached_property
+    def local_index(self) -> np.ndarray:
+        """``local_index[k]`` = the type-local index of node ``k``."""
+        out = np.zeros(len(self.nodes), dtype=np.int64)
+        for t in self.node_types:
+            out[self.nodes_of_type(t)] = np.arange(self.num_nodes(t))
+        return out
+
+    @property
+    def joint_stems(self) -> tuple[str, ...]:
+        """The stem of each joint node, in type-local (joint node) order."""
+        return tuple(self.nodes[k].stem for k in self.nodes_of_type("joint"))
+
+    @cached_property
+    def action_to_joint(self) -> np.ndarray:
+        """``(act_dim,)``: for actuator ``i``, the type-local index of the joint node it drives."""
+        return self.local_index[list(self.action_nodes)]
+
+    def edge_index(self, edge_type: tuple[str, str, str]) -> np.ndarray:
+        """``(2, E)`` type-local source/target indices of one edge type (``E`` may be 0)."""
+        src_t, rel, dst_t = edge_type
+        pairs = []
+        for k, n in enumerate(self.nodes):
+            if n.parent < 0:
+                continue
+            p = self.nodes[n.parent]
+            if rel == "to_child" and p.type == src_t and n.type == dst_t:
+                pairs.append((self.local_index[n.parent], self.local_index[k]))
+            elif rel == "to_parent" and n.type == src_t and p.type == dst_t:
+                pairs.append((self.local_index[k], self.local_index[n.parent]))
+        return np.asarray(pairs, dtype=np.int64).reshape(-1, 2).T.copy()
+
+    def feature_index(self, node_type: str) -> np.ndarray:
+        """``(num_nodes(node_type), len(NODE_FEATURES[node_type]))`` indices into the flat
+        observation, ``-1`` where a slot is absent (zero-padded), so that
+        ``x = where(idx >= 0, obs[idx], 0)`` gives that type's node features."""
+        width = len(NODE_FEATURES[node_type])
+        idx = np.full((self.num_nodes(node_type), width), -1, dtype=np.int64)
+        for seg in self.obs_layout:
+            if self.nodes[seg.node].type == node_type:
+                idx[self.local_index[seg.node], list(seg.slots)] = np.arange(seg.start, seg.stop)
+        return idx
+
+    def node_features(self, obs: np.ndarray | torch.Tensor) -> dict[str, torch.Tensor]:
+        """Node features of one observation ``(obs_dim,)``: ``{type: (num_nodes, F_type)}``."""
+        obs = torch.as_tensor(obs, dtype=torch.float32)
+        out = {}
+        for t in self.node_types:
+            idx = torch.from_numpy(self.feature_index(t))
+            padded = torch.cat([obs, torch.ones(1) if t == "body" else torch.zeros(1)])
+            out[t] = padded[idx.clamp(min=-1)]  # index -1 reads the appended pad value
+        return out
+
+    def to_heterodata(self, obs: np.ndarray | torch.Tensor | None = None):
+        """This body as a ``torch_geometric.data.HeteroData`` with every node and edge type of its
+        kind present (empty where absent). Node features come from ``obs`` (zeros if ``None``)."""
+        from torch_geometric.data import HeteroData
+
+        data = HeteroData()
+        feats = self.node_features(np.zeros(self.obs_dim) if obs is None else obs)
+        for t in self.node_types:
+            data[t].x = feats[t]
+            data[t].num_nodes = self.num_nodes(t)
+        for et in self.edge_types:
+            data[et].edge_index = torch.from_numpy(self.edge_index(et))
+        # Which type-local joint row drives actuator i (so actions map back to the env's vector).
+        data["joint"].action_to_joint = torch.from_numpy(self.action_to_joint.copy())
+        return data
+
+    def describe(self) -> dict:
+        """A plain-data description (names, types, parents, layouts) for checkpoints and logs."""
+        return {
+            "name": self.name,
+            "source": self.source,
+            "root_kind": self.root_kind,
+            "nodes": [{"name": n.name, "type": n.type, "stem": n.stem, "parent": n.parent} for n in self.nodes],
+            "obs_dim": self.obs_dim,
+            "act_dim": self.act_dim,
+        }
+
+    def __repr__(self) -> str:
+        counts = ", ".join(f"{t}={self.num_nodes(t)}" for t in self.node_types)
+        return f"Morphology({self.name!r}, {counts}, obs_dim={self.obs_dim}, act_dim={self.act_dim})"
+
+
+# ---------------------------------------------------------------------- helpers
+def _name(model: mujoco.MjModel, kind: str, i: int) -> str:
+    obj = getattr(model, kind)(i)
+    return obj.name or f"{kind}{i}"
+
+
+def _body_joints(model: mujoco.MjModel, body: int) -> list[int]:
+    start, num = int(model.body_jntadr[body]), int(model.body_jntnum[body])
+    return list(range(start, start + num)) if start >= 0 else []
+
+
+def _is_descendant(model: mujoco.MjModel, body: int, ancestor: int) -> bool:
+    while body > 0:
+        if body == ancestor:
+            return True
+        body = int(model.body_parentid[body])
+    return ancestor == 0
+
+
+def _find_root_body(model: mujoco.MjModel, actuated: dict[int, int], fail) -> int:
+    """The top-level body whose subtree holds every actuated joint (the torso)."""
+    tops = {int(model.body_rootid[model.jnt_bodyid[j]]) for j in actuated}
+    if len(tops) != 1:
+        names = sorted(_name(model, "body", b) for b in tops)
+        raise fail(f"actuated joints lie in several separate bodies {names}; one connected body is supported")
+    top = tops.pop()
+    return top
+
+
+def _axis_name(axis: np.ndarray) -> str | None:
+    k = int(np.argmax(np.abs(axis)))
+    if abs(abs(axis[k]) - 1.0) > 1e-6:
+        return None
+    return "xyz"[k]
+
+
+def _root_features(model: mujoco.MjModel, root_joints: list[int], fail):
+    """Names, slots and state sources of the root node's features, plus the root's kind."""
+    names: list[str] = []
+    src: list[int] = []
+    vel: list[bool] = []
+    root_x = pitch = None
+    kinds = []
+    for j in root_joints:
+        jt = model.jnt_type[j]
+        q, d = int(model.jnt_qposadr[j]), model.nq + int(model.jnt_dofadr[j])
+        if jt == mujoco.mjtJoint.mjJNT_FREE:
+            kinds.append("free")
+            root_x = q
+            names += ["z", "quat_w", "quat_x", "quat_y", "quat_z"]
+            src += [q + 2, q + 3, q + 4, q + 5, q + 6]
+            vel += [False] * 5
+            names += ["vel_x", "vel_y", "vel_z", "angvel_x", "angvel_y", "angvel_z"]
+            src += list(range(d, d + 6))
+            vel += [True] * 6
+            continue
+        axis = _axis_name(model.jnt_axis[j])
+        if axis is None:
+            raise fail(f"root joint {_name(model, 'joint', j)!r} has axis {model.jnt_axis[j]}; only x/y/z axes are supported")
+        if jt == mujoco.mjtJoint.mjJNT_SLIDE:
+            kinds.append(f"slide_{axis}")
+            if axis == "x":
+                root_x = q
+            if axis == "z":  # horizontal positions are left out (translation invariance)
+                names.append("z"), src.append(q), vel.append(False)
+            names.append(f"vel_{axis}"), src.append(d), vel.append(True)
+        else:  # hinge
+            kinds.append(f"hinge_{axis}")
+            if axis == "y":
+                pitch = q
+            names.append(f"rot_{axis}"), src.append(q), vel.append(False)
+            names.append(f"angvel_{axis}"), src.append(d), vel.append(True)
+    if len(set(names)) != len(names):
+        raise fail(f"root joints {[_name(model, 'joint', j) for j in root_joints]} repeat an axis")
+    # Lay the root's features out in vocabulary order so every body orders them the same way.
+    order = sorted(range(len(names)), key=lambda i: ROOT_FEATURES.index(names[i]))
+    names = [names[i] for i in order]
+    src = [src[i] for i in order]
+    vel = [vel[i] for i in order]
+    slots = tuple(ROOT_FEATURES.index(n) for n in names)
+    if not root_joints:
+        root_kind = "fixed"
+    elif kinds == ["free"]:
+        root_kind = "free"
+    elif sorted(kinds) == ["hinge_y", "slide_x", "slide_z"]:
+        root_kind = "planar"
+    else:
+        root_kind = "other"
+    return tuple(names), slots, src, vel, root_kind, root_x, pitch

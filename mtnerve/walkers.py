@@ -1,0 +1,119 @@
+"""The five planar Walker bodies: a registry from name to MJCF asset and task rules.
+
+Each entry pairs a file in ``morphologies/`` with the reward weight, reset noise and termination
+rule of that body (the fact sheet's values, with heights scaled to our own geometry), in the spirit
+of dm_control's ``suite/walker.py`` beside ``walker.xml``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import mujoco
+import numpy as np
+
+MORPHOLOGY_DIR = Path(__file__).resolve().parent.parent / "morphologies"
+
+
+@dataclass(frozen=True)
+class TerminationRule:
+    """When an episode ends early. Every bound is optional; ``None`` disables it.
+
+    Attributes:
+        torso_z_range: the root body's height must stay strictly inside ``(low, high)``.
+        max_abs_pitch: ``|pitch|`` (the root hinge about y, radians) must stay below this.
+        min_site_z: each named site's world height must stay above its bound.
+        max_abs_state: every entry of ``concat(qpos, qvel)[2:]`` must stay below this (Hopper's rule).
+    """
+
+    torso_z_range: tuple[float, float] | None = None
+    max_abs_pitch: float | None = None
+    min_site_z: dict[str, float] = field(default_factory=dict)
+    max_abs_state: float | None = None
+
+
+@dataclass(frozen=True)
+class WalkerSpec:
+    """One walker task: its asset and the constants of its reward, reset and termination."""
+
+    name: str
+    ctrl_cost: float
+    # "uniform": qpos and qvel ~ U(-noise, noise); "cheetah": qpos ~ U(-noise, noise), qvel ~ noise * N(0, 1).
+    reset_noise: float = 0.005
+    reset_noise_kind: str = "uniform"
+    termination: TerminationRule = field(default_factory=TerminationRule)
+
+    @property
+    def xml_path(self) -> Path:
+        return MORPHOLOGY_DIR / f"Walker-{self.name}.xml"
+
+    @property
+    def env_id(self) -> str:
+        return f"mtnerve/Walker-{self.name}-v0"
+
+
+def is_unhealthy(
+    rule: TerminationRule,
+    model: mujoco.MjModel,
+    data: mujoco.MjData,
+    root_body: int,
+    pitch_qpos: int | None,
+) -> bool:
+    """Whether ``data`` breaks ``rule``. Site heights are read from ``data.site_xpos``, so the caller
+    must have run at least ``mj_kinematics`` (``mj_step`` leaves them one substep behind, which is
+    fine for a termination test)."""
+    state = np.concatenate([data.qpos, data.qvel])
+    if not np.isfinite(state).all():
+        return True
+    if rule.max_abs_state is not None and np.any(np.abs(state[2:]) >= rule.max_abs_state):
+        return True
+    if rule.torso_z_range is not None:
+        z = data.xpos[root_body, 2]
+        low, high = rule.torso_z_range
+        if not (low < z < high):
+            return True
+    if rule.max_abs_pitch is not None and pitch_qpos is not None:
+        if abs(data.qpos[pitch_qpos]) >= rule.max_abs_pitch:
+            return True
+    for site, low in rule.min_site_z.items():
+        if data.site(site).xpos[2] <= low:
+            return True
+    return False
+
+
+# Values below are tuned to the geometry of our own files in morphologies/ (see the fact sheet for
+# the originals): a body standing after reset never trips them, a fallen one always does.
+WALKER_SPECS: dict[str, WalkerSpec] = {
+    "HalfHumanoid": WalkerSpec(
+        name="HalfHumanoid",
+        ctrl_cost=1e-3,
+        termination=TerminationRule(torso_z_range=(0.8, 2.0), max_abs_pitch=1.0),
+    ),
+    "Hopper": WalkerSpec(
+        name="Hopper",
+        ctrl_cost=1e-3,
+        termination=TerminationRule(torso_z_range=(0.7, float("inf")), max_abs_pitch=0.2, max_abs_state=100.0),
+    ),
+    "Horse": WalkerSpec(
+        name="Horse",
+        ctrl_cost=0.1,
+        reset_noise=0.1,
+        reset_noise_kind="cheetah",
+        termination=TerminationRule(min_site_z={"head_tip": 1.2, "torso_front": 0.7, "torso_back": 0.7}),
+    ),
+    "Ostrich": WalkerSpec(
+        name="Ostrich",
+        ctrl_cost=1e-3,
+        termination=TerminationRule(torso_z_range=(0.8, 2.0), max_abs_pitch=1.0, min_site_z={"head_tip": 1.1}),
+    ),
+    "Wolf": WalkerSpec(
+        name="Wolf",
+        ctrl_cost=0.1,
+        reset_noise=0.1,
+        reset_noise_kind="cheetah",
+        termination=TerminationRule(min_site_z={"torso_front": 0.7, "torso_back": 0.7}),
+    ),
+}
+
+WALKERS: tuple[str, ...] = tuple(WALKER_SPECS)

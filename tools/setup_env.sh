@@ -1,0 +1,15 @@
+#!/usr/bin/env bash
+# Create .venv (if missing) and install mtnerve into it. The CPU build of torch goes in first, so that the
+# package's own torch range is already met and pip never pulls a multi-GB CUDA build. GPU users: install
+# your own torch into the venv before running this, and it will be kept.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+VENV="${MTNERVE_VENV:-.venv}"
+if [ ! -x "$VENV/bin/python" ]; then
+    python3 -m venv "$VENV"
+fi
+PY="$VENV/bin/python"
+if ! "$PY" -c "import torch" 2>/dev/null; then
+    "$PY" -m pip install -q "torch==2.13.0"
+fi
+"$PY" -m pip install -q -e ".[dev]"
