@@ -4,7 +4,7 @@
   <option timestep="0.002" integrator="RK4"/>
 
   <default>
-    <joint type="hinge" axis="0 1 0" limited="true" armature="0.01" damping="0.1"/>
+    <joint type="hinge" axis="0 1 0" limited="true" armature="0.1" damping="1"/>
     <geom type="capsule" density="1000" contype="1" conaffinity="0" condim="3"
           friction="0.9 0.1 0.1" rgba="0.75 0.55 0.35 1"/>
     <motor ctrllimited="true" ctrlrange="-1 1" gear="100"/>

@@ -6,7 +6,7 @@
   <option timestep="0.002" integrator="RK4"/>
 
   <default>
-    <joint type="hinge" axis="0 1 0" limited="true" armature="0.1" damping="3" stiffness="150"/>
+    <joint type="hinge" axis="0 1 0" limited="true" armature="0.1" damping="3" stiffness="0"/>
     <geom type="capsule" density="1000" contype="1" conaffinity="0" condim="3"
           friction="0.9 0.1 0.1" size="0.046" rgba="0.6 0.45 0.3 1"/>
     <motor ctrllimited="true" ctrlrange="-1 1" gear="100"/>
@@ -24,25 +24,25 @@
       <joint name="rootx" type="slide" axis="1 0 0" limited="false" armature="0" damping="0" stiffness="0"/>
       <joint name="rootz" type="slide" axis="0 0 1" limited="false" armature="0" damping="0" stiffness="0"/>
       <joint name="rooty" type="hinge" axis="0 1 0" limited="false" armature="0" damping="0" stiffness="0"/>
-      <geom name="torso_geom" fromto="-0.5 0 0 0.5 0 0" size="0.06" density="500"/>
+      <geom name="torso_geom" fromto="-0.5 0 0 0.5 0 0" size="0.066" density="500"/>
       <site name="torso_front" pos="0.5 0 0" size="0.02"/>
       <site name="torso_back" pos="-0.5 0 0" size="0.02"/>
 
       <body name="neck_body" pos="0.5 0 0">
-        <joint name="neck" range="-30 30" stiffness="60" damping="2"/>
+        <joint name="neck" range="-30 30" stiffness="120" damping="3"/>
         <geom name="neck_geom" fromto="0 0 0 0.15 0 0.4" size="0.04"/>
         <geom name="head_geom" fromto="0.15 0 0.4 0.4 0 0.3" size="0.05"/>
-        <site name="head_tip" pos="0.4 0 0.3" size="0.02"/>
+        <site name="head_tip" pos="0.446 0 0.281" size="0.02"/>
       </body>
 
       <body name="back_thigh_body" pos="-0.5 0 0">
-        <joint name="back_thigh" range="-60 45" stiffness="240" damping="6"/>
+        <joint name="back_thigh" range="-60 45" stiffness="380" damping="9.5"/>
         <geom name="back_thigh_geom" fromto="0 0 0 0.1 0 -0.45"/>
         <body name="back_leg_body" pos="0.1 0 -0.45">
-          <joint name="back_leg" range="-45 60" stiffness="180" damping="4.5"/>
+          <joint name="back_leg" range="-45 60" stiffness="290" damping="7.25"/>
           <geom name="back_leg_geom" fromto="0 0 0 -0.15 0 -0.45"/>
           <body name="back_foot_body" pos="-0.15 0 -0.45">
-            <joint name="back_foot" range="-45 45" stiffness="120" damping="3"/>
+            <joint name="back_foot" range="-45 45" stiffness="190" damping="4.75"/>
             <geom name="back_foot_geom" class="foot" fromto="0 0 0 0.05 0 -0.3"/>
             <site name="back_foot_tip" pos="0.05 0 -0.346" size="0.01"/>
           </body>
@@ -50,13 +50,13 @@
       </body>
 
       <body name="front_thigh_body" pos="0.5 0 0">
-        <joint name="front_thigh" range="-60 45" stiffness="180" damping="4.5"/>
+        <joint name="front_thigh" range="-60 45" stiffness="290" damping="7.25"/>
         <geom name="front_thigh_geom" fromto="0 0 0 -0.05 0 -0.45"/>
         <body name="front_leg_body" pos="-0.05 0 -0.45">
-          <joint name="front_leg" range="-60 45" stiffness="120" damping="3"/>
+          <joint name="front_leg" range="-60 45" stiffness="190" damping="4.75"/>
           <geom name="front_leg_geom" fromto="0 0 0 0.05 0 -0.45"/>
           <body name="front_foot_body" pos="0.05 0 -0.45">
-            <joint name="front_foot" range="-45 45" stiffness="60" damping="1.5"/>
+            <joint name="front_foot" range="-45 45" stiffness="100" damping="2.5"/>
             <geom name="front_foot_geom" class="foot" fromto="0 0 0 0.05 0 -0.3"/>
             <site name="front_foot_tip" pos="0.05 0 -0.346" size="0.01"/>
           </body>

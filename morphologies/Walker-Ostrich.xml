@@ -5,7 +5,7 @@
   <option timestep="0.002" integrator="RK4"/>
 
   <default>
-    <joint type="hinge" axis="0 1 0" limited="true" armature="0.01" damping="0.1"/>
+    <joint type="hinge" axis="0 1 0" limited="true" armature="0.1" damping="1"/>
     <geom type="capsule" density="1000" contype="1" conaffinity="0" condim="3"
           friction="0.9 0.1 0.1" rgba="0.6 0.5 0.45 1"/>
     <motor ctrllimited="true" ctrlrange="-1 1" gear="100"/>
@@ -19,25 +19,13 @@
     <geom name="floor" type="plane" size="50 50 0.1" contype="1" conaffinity="1"
           friction="1.0 0.1 0.1" rgba="0.7 0.75 0.8 1"/>
 
-    <body name="torso" pos="0 0 1.205">
+    <body name="torso" pos="0 0 1.2">
       <joint name="rootx" type="slide" axis="1 0 0" limited="false" armature="0" damping="0" stiffness="0"/>
       <joint name="rootz" type="slide" axis="0 0 1" limited="false" armature="0" damping="0" stiffness="0"/>
       <joint name="rooty" type="hinge" axis="0 1 0" limited="false" armature="0" damping="0" stiffness="0"/>
-      <geom name="torso_geom" fromto="-0.25 0 0 0.25 0 0" size="0.12" density="300" rgba="0.3 0.3 0.3 1"/>
+      <geom name="torso_geom" fromto="-0.25 0 0 0.25 0 0" size="0.11" density="300" rgba="0.3 0.3 0.3 1"/>
 
-      <body name="tail_body" pos="-0.25 0 0">
-        <joint name="tail" range="-45 45"/>
-        <geom name="tail_geom" fromto="0 0 0 -0.3 0 0.12" size="0.03" rgba="0.3 0.3 0.3 1"/>
-      </body>
-
-      <body name="neck_body" pos="0.25 0 0">
-        <joint name="neck" range="-45 45"/>
-        <geom name="neck_geom" fromto="0 0 0 0.15 0 0.5" size="0.035"/>
-        <geom name="head_geom" fromto="0.15 0 0.5 0.3 0 0.5" size="0.05"/>
-        <site name="head_tip" pos="0.35 0 0.5" size="0.01"/>
-      </body>
-
-      <body name="right_thigh_body" pos="0 0 0">
+      <body name="right_thigh_body" pos="0.09 0 0">
         <joint name="right_thigh" range="-150 0"/>
         <geom name="right_thigh_geom" fromto="0 0 0 0 0 -0.55" size="0.04"/>
         <body name="right_leg_body" pos="0 0 -0.55">
@@ -45,13 +33,13 @@
           <geom name="right_leg_geom" fromto="0 0 0 0 0 -0.6" size="0.035"/>
           <body name="right_foot_body" pos="0 0 -0.6">
             <joint name="right_foot" range="-45 45"/>
-            <geom name="right_foot_geom" class="foot" fromto="-0.05 0 0 0.2 0 0" size="0.05"/>
-            <site name="right_foot_tip" pos="0.2 0 -0.05" size="0.01"/>
+            <geom name="right_foot_geom" class="foot" fromto="-0.05 0 0 0.2 0 0" size="0.045"/>
+            <site name="right_foot_tip" pos="0.2 0 -0.045" size="0.01"/>
           </body>
         </body>
       </body>
 
-      <body name="left_thigh_body" pos="0 0 0">
+      <body name="left_thigh_body" pos="0.09 0 0">
         <joint name="left_thigh" range="-150 0"/>
         <geom name="left_thigh_geom" fromto="0 0 0 0 0 -0.55" size="0.04" rgba="0.45 0.38 0.34 1"/>
         <body name="left_leg_body" pos="0 0 -0.55">
@@ -59,10 +47,22 @@
           <geom name="left_leg_geom" fromto="0 0 0 0 0 -0.6" size="0.035" rgba="0.45 0.38 0.34 1"/>
           <body name="left_foot_body" pos="0 0 -0.6">
             <joint name="left_foot" range="-45 45"/>
-            <geom name="left_foot_geom" class="foot" fromto="-0.05 0 0 0.2 0 0" size="0.05"/>
-            <site name="left_foot_tip" pos="0.2 0 -0.05" size="0.01"/>
+            <geom name="left_foot_geom" class="foot" fromto="-0.05 0 0 0.2 0 0" size="0.045"/>
+            <site name="left_foot_tip" pos="0.2 0 -0.045" size="0.01"/>
           </body>
         </body>
+      </body>
+
+      <body name="tail_body" pos="-0.25 0 0">
+        <joint name="tail" range="-45 45" stiffness="20"/>
+        <geom name="tail_geom" fromto="0 0 0 -0.3 0 0.12" size="0.03" rgba="0.3 0.3 0.3 1"/>
+      </body>
+
+      <body name="neck_body" pos="0.25 0 0">
+        <joint name="neck" range="-45 45" stiffness="40"/>
+        <geom name="neck_geom" fromto="0 0 0 0.15 0 0.5" size="0.035"/>
+        <geom name="head_geom" fromto="0.15 0 0.5 0.3 0 0.5" size="0.05"/>
+        <site name="head_tip" pos="0.35 0 0.5" size="0.01"/>
       </body>
     </body>
   </worldbody>

@@ -6,7 +6,7 @@
   <option timestep="0.002" integrator="RK4"/>
 
   <default>
-    <joint type="hinge" axis="0 1 0" limited="true" armature="0.1" damping="3" stiffness="150"/>
+    <joint type="hinge" axis="0 1 0" limited="true" armature="0.1" damping="3" stiffness="0"/>
     <geom type="capsule" density="1000" contype="1" conaffinity="0" condim="3"
           friction="0.9 0.1 0.1" size="0.046" rgba="0.5 0.5 0.55 1"/>
     <motor ctrllimited="true" ctrlrange="-1 1" gear="100"/>
@@ -24,18 +24,18 @@
       <joint name="rootx" type="slide" axis="1 0 0" limited="false" armature="0" damping="0" stiffness="0"/>
       <joint name="rootz" type="slide" axis="0 0 1" limited="false" armature="0" damping="0" stiffness="0"/>
       <joint name="rooty" type="hinge" axis="0 1 0" limited="false" armature="0" damping="0" stiffness="0"/>
-      <geom name="torso_geom" fromto="-0.5 0 0 0.5 0 0" size="0.09" density="1000"/>
+      <geom name="torso_geom" fromto="-0.5 0 0 0.5 0 0" size="0.1" density="500"/>
       <site name="torso_front" pos="0.5 0 0" size="0.02"/>
       <site name="torso_back" pos="-0.5 0 0" size="0.02"/>
 
       <body name="back_right_thigh_body" pos="-0.5 0.1 0">
-        <joint name="back_right_thigh" range="-60 45" stiffness="240" damping="6"/>
+        <joint name="back_right_thigh" range="-60 45" stiffness="380" damping="9.5"/>
         <geom name="back_right_thigh_geom" fromto="0 0 0 0.1 0 -0.45" rgba="0.5 0.5 0.55 1"/>
         <body name="back_right_leg_body" pos="0.1 0 -0.45">
-          <joint name="back_right_leg" range="-45 60" stiffness="180" damping="4.5"/>
+          <joint name="back_right_leg" range="-45 60" stiffness="290" damping="7.25"/>
           <geom name="back_right_leg_geom" fromto="0 0 0 -0.15 0 -0.45" rgba="0.5 0.5 0.55 1"/>
           <body name="back_right_foot_body" pos="-0.15 0 -0.45">
-            <joint name="back_right_foot" range="-45 45" stiffness="120" damping="3"/>
+            <joint name="back_right_foot" range="-45 45" stiffness="190" damping="4.75"/>
             <geom name="back_right_foot_geom" class="foot" fromto="0 0 0 0.05 0 -0.3"/>
             <site name="back_right_foot_tip" pos="0.05 0 -0.346" size="0.01"/>
           </body>
@@ -43,13 +43,13 @@
       </body>
 
       <body name="back_left_thigh_body" pos="-0.5 -0.1 0">
-        <joint name="back_left_thigh" range="-60 45" stiffness="240" damping="6"/>
+        <joint name="back_left_thigh" range="-60 45" stiffness="380" damping="9.5"/>
         <geom name="back_left_thigh_geom" fromto="0 0 0 0.1 0 -0.45" rgba="0.38 0.38 0.42 1"/>
         <body name="back_left_leg_body" pos="0.1 0 -0.45">
-          <joint name="back_left_leg" range="-45 60" stiffness="180" damping="4.5"/>
+          <joint name="back_left_leg" range="-45 60" stiffness="290" damping="7.25"/>
           <geom name="back_left_leg_geom" fromto="0 0 0 -0.15 0 -0.45" rgba="0.38 0.38 0.42 1"/>
           <body name="back_left_foot_body" pos="-0.15 0 -0.45">
-            <joint name="back_left_foot" range="-45 45" stiffness="120" damping="3"/>
+            <joint name="back_left_foot" range="-45 45" stiffness="190" damping="4.75"/>
             <geom name="back_left_foot_geom" class="foot" fromto="0 0 0 0.05 0 -0.3"/>
             <site name="back_left_foot_tip" pos="0.05 0 -0.346" size="0.01"/>
           </body>
@@ -57,13 +57,13 @@
       </body>
 
       <body name="front_right_thigh_body" pos="0.5 0.1 0">
-        <joint name="front_right_thigh" range="-60 45" stiffness="180" damping="4.5"/>
+        <joint name="front_right_thigh" range="-60 45" stiffness="290" damping="7.25"/>
         <geom name="front_right_thigh_geom" fromto="0 0 0 -0.05 0 -0.45" rgba="0.5 0.5 0.55 1"/>
         <body name="front_right_leg_body" pos="-0.05 0 -0.45">
-          <joint name="front_right_leg" range="-60 45" stiffness="120" damping="3"/>
+          <joint name="front_right_leg" range="-60 45" stiffness="190" damping="4.75"/>
           <geom name="front_right_leg_geom" fromto="0 0 0 0.05 0 -0.45" rgba="0.5 0.5 0.55 1"/>
           <body name="front_right_foot_body" pos="0.05 0 -0.45">
-            <joint name="front_right_foot" range="-45 45" stiffness="60" damping="1.5"/>
+            <joint name="front_right_foot" range="-45 45" stiffness="100" damping="2.5"/>
             <geom name="front_right_foot_geom" class="foot" fromto="0 0 0 0.05 0 -0.3"/>
             <site name="front_right_foot_tip" pos="0.05 0 -0.346" size="0.01"/>
           </body>
@@ -71,13 +71,13 @@
       </body>
 
       <body name="front_left_thigh_body" pos="0.5 -0.1 0">
-        <joint name="front_left_thigh" range="-60 45" stiffness="180" damping="4.5"/>
+        <joint name="front_left_thigh" range="-60 45" stiffness="290" damping="7.25"/>
         <geom name="front_left_thigh_geom" fromto="0 0 0 -0.05 0 -0.45" rgba="0.38 0.38 0.42 1"/>
         <body name="front_left_leg_body" pos="-0.05 0 -0.45">
-          <joint name="front_left_leg" range="-60 45" stiffness="120" damping="3"/>
+          <joint name="front_left_leg" range="-60 45" stiffness="190" damping="4.75"/>
           <geom name="front_left_leg_geom" fromto="0 0 0 0.05 0 -0.45" rgba="0.38 0.38 0.42 1"/>
           <body name="front_left_foot_body" pos="0.05 0 -0.45">
-            <joint name="front_left_foot" range="-45 45" stiffness="60" damping="1.5"/>
+            <joint name="front_left_foot" range="-45 45" stiffness="100" damping="2.5"/>
             <geom name="front_left_foot_geom" class="foot" fromto="0 0 0 0.05 0 -0.3"/>
             <site name="front_left_foot_tip" pos="0.05 0 -0.346" size="0.01"/>
           </body>

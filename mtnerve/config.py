@@ -1,0 +1,335 @@
+"""Typed configuration of a training run, read from ``configs/*.yaml`` with strict validation.
+
+A YAML file maps onto :class:`Config` section by section (``model``, ``ppo``, ``env``, ``train``,
+``wandb``). Unknown keys, wrong types and out-of-range values are refused before any work starts,
+and every error names the offending key (``ppo.lr: expected a number, got 'fast'``). Dotted
+overrides (``ppo.lr=1e-4``) are applied to the raw mapping first and validated the same way.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import types
+import typing
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+from mtnerve.models.config import MODEL_KINDS, ModelConfig
+from mtnerve.walkers import WALKERS
+
+
+class ConfigError(ValueError):
+    """A configuration the run refuses. The message starts with the dotted key at fault."""
+
+
+@dataclass
+class PPOConfig:
+    """The PPO update. Defaults are NerveNet's (paper Table 4 and its code), see ``shared/facts/anchors.md``.
+
+    steps_per_env: control steps each environment collects per iteration; the batch is
+        ``steps_per_env × envs_per_walker × number of bodies`` samples.
+    minibatch_size: samples per gradient step; minibatches mix bodies and time steps.
+    lr_schedule: "linear" (anneal to 0 over the run), "kl_adaptive" (NerveNet: ÷1.5 when the
+        iteration's KL > 2·target_kl, ×1.5 when < target_kl/2, within [lr_min, lr_max]) or "constant".
+    kl_early_stop: stop an iteration's epochs once the approximate KL exceeds 1.5·target_kl.
+    task_weighting: "task" (each body's mean loss weighted equally, as NerveNet averages per-task
+        gradients) or "sample" (every sample weighted equally).
+    clip_value_loss: clip the value update around the old values by ``clip_coef`` (PPO2 style).
+    norm_obs / norm_reward: observation normalisation per (node type, feature slot) and reward
+        scaling per body by the running std of the discounted return.
+    """
+
+    steps_per_env: int = 256
+    epochs: int = 10
+    minibatch_size: int = 64
+    gamma: float = 0.99
+    gae_lambda: float = 0.95
+    clip_coef: float = 0.2
+    clip_value_loss: bool = False
+    ent_coef: float = 0.0
+    vf_coef: float = 0.5
+    max_grad_norm: float = 5.0
+    lr: float = 3e-4
+    lr_schedule: str = "linear"
+    lr_min: float = 1e-5
+    lr_max: float = 1e-2
+    target_kl: float = 0.01
+    kl_early_stop: bool = False
+    adam_eps: float = 1e-5
+    norm_adv: bool = True
+    task_weighting: str = "task"
+    norm_obs: bool = True
+    norm_reward: bool = True
+    obs_clip: float = 10.0
+    reward_clip: float = 10.0
+
+
+@dataclass
+class EnvConfig:
+    """The bodies trained on: bundled walkers by name and/or any MJCF files (tasks in that order).
+
+    envs_per_walker: environments per body, the same for every body (equal timesteps per task).
+    env_kwargs: keyword arguments passed to every environment (e.g. ``ctrl_cost``, ``mass_scale``).
+    """
+
+    walkers: list[str] = field(default_factory=lambda: list(WALKERS))
+    xml_files: list[str] = field(default_factory=list)
+    envs_per_walker: int = 2
+    env_kwargs: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def num_tasks(self) -> int:
+        return len(self.walkers) + len(self.xml_files)
+
+    @property
+    def num_envs(self) -> int:
+        return self.num_tasks * self.envs_per_walker
+
+
+@dataclass
+class TrainConfig:
+    """Run length and housekeeping.
+
+    total_steps: environment steps summed over all bodies; rounded up to whole control steps of
+        every environment (a multiple of ``env.num_envs``).
+    checkpoint_every: iterations between checkpoints (one is always written at the end).
+    keep_checkpoints: how many of the newest checkpoints stay on disk.
+    torch_threads: ``torch.set_num_threads``; 1 is fastest for these small networks on 2 cores.
+    progress: show a tqdm progress bar.
+    """
+
+    total_steps: int = 1_000_000
+    seed: int = 0
+    torch_threads: int = 1
+    checkpoint_every: int = 10
+    keep_checkpoints: int = 3
+    progress: bool = True
+
+
+@dataclass
+class WandbConfig:
+    """Weights & Biases logging. ``mode`` None means: the ``WANDB_MODE`` env var, else "offline"."""
+
+    mode: str | None = None
+    project: str = "mtnerve"
+    entity: str | None = None
+    name: str | None = None
+
+
+@dataclass
+class Config:
+    model: ModelConfig = field(default_factory=ModelConfig)
+    ppo: PPOConfig = field(default_factory=PPOConfig)
+    env: EnvConfig = field(default_factory=EnvConfig)
+    train: TrainConfig = field(default_factory=TrainConfig)
+    wandb: WandbConfig = field(default_factory=WandbConfig)
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    @property
+    def batch_steps(self) -> int:
+        """Environment steps per full iteration, summed over all bodies."""
+        return self.ppo.steps_per_env * self.env.num_envs
+
+
+# ---------------------------------------------------------------------- building from plain data
+def _type_name(tp: Any) -> str:
+    return {int: "an integer", float: "a number", bool: "true/false", str: "a string"}.get(tp, str(tp))
+
+
+def _coerce(value: Any, tp: Any, key: str) -> Any:
+    """Check ``value`` against the annotation ``tp`` (int, float, bool, str, list[...], dict, X | None)."""
+    origin = typing.get_origin(tp)
+    if origin in (typing.Union, types.UnionType):
+        args = typing.get_args(tp)
+        if value is None and type(None) in args:
+            return None
+        inner = [a for a in args if a is not type(None)]
+        return _coerce(value, inner[0], key)
+    if origin is list:
+        if not isinstance(value, list):
+            raise ConfigError(f"{key}: expected a list, got {value!r}")
+        (item_tp,) = typing.get_args(tp)
+        return [_coerce(v, item_tp, f"{key}[{i}]") for i, v in enumerate(value)]
+    if origin is dict or tp is dict:
+        if not isinstance(value, dict):
+            raise ConfigError(f"{key}: expected a mapping, got {value!r}")
+        return dict(value)
+    if tp is Any:
+        return value
+    if tp is bool:
+        if not isinstance(value, bool):
+            raise ConfigError(f"{key}: expected true/false, got {value!r}")
+        return value
+    if tp is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            # Accept 1e6-style integers written as floats, which YAML reads as float.
+            if isinstance(value, float) and value.is_integer():
+                return int(value)
+            raise ConfigError(f"{key}: expected an integer, got {value!r}")
+        return value
+    if tp is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ConfigError(f"{key}: expected a number, got {value!r}")
+        return float(value)
+    if tp is str:
+        if not isinstance(value, str):
+            raise ConfigError(f"{key}: expected a string, got {value!r}")
+        return value
+    raise ConfigError(f"{key}: unsupported type {tp}")
+
+
+def _build(cls: type, data: Any, prefix: str) -> Any:
+    if data is None:
+        data = {}
+    if not isinstance(data, dict):
+        raise ConfigError(f"{prefix or 'config'}: expected a mapping, got {data!r}")
+    hints = typing.get_type_hints(cls)
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    unknown = sorted(set(data) - set(fields))
+    if unknown:
+        key = f"{prefix}.{unknown[0]}" if prefix else unknown[0]
+        raise ConfigError(f"{key}: unknown key; {cls.__name__} has {sorted(fields)}")
+    kwargs = {}
+    for name, value in data.items():
+        key = f"{prefix}.{name}" if prefix else name
+        tp = hints[name]
+        if dataclasses.is_dataclass(tp):
+            kwargs[name] = _build(tp, value, key)
+        else:
+            kwargs[name] = _coerce(value, tp, key)
+    return cls(**kwargs)
+
+
+def _check_values(cfg: Config) -> None:
+    """Range checks; each error names its key."""
+
+    def need(ok: bool, key: str, msg: str) -> None:
+        if not ok:
+            raise ConfigError(f"{key}: {msg}")
+
+    def choice(value: Any, options: tuple | list, key: str) -> None:
+        need(value in options, key, f"must be one of {list(options)}, got {value!r}")
+
+    p, e, t, m = cfg.ppo, cfg.env, cfg.train, cfg.model
+    choice(m.kind, MODEL_KINDS, "model.kind")
+    for key in ("steps_per_env", "epochs", "minibatch_size"):
+        need(getattr(p, key) > 0, f"ppo.{key}", f"must be positive, got {getattr(p, key)}")
+    need(0.0 < p.gamma <= 1.0, "ppo.gamma", f"must be in (0, 1], got {p.gamma}")
+    need(0.0 <= p.gae_lambda <= 1.0, "ppo.gae_lambda", f"must be in [0, 1], got {p.gae_lambda}")
+    for key in ("clip_coef", "lr", "lr_min", "lr_max", "target_kl", "adam_eps", "max_grad_norm", "obs_clip", "reward_clip"):
+        v = getattr(p, key)
+        need(math.isfinite(v) and v > 0, f"ppo.{key}", f"must be a positive number, got {v}")
+    for key in ("ent_coef", "vf_coef"):
+        v = getattr(p, key)
+        need(math.isfinite(v) and v >= 0, f"ppo.{key}", f"must be a non-negative number, got {v}")
+    need(p.lr_min <= p.lr_max, "ppo.lr_min", f"must not exceed ppo.lr_max ({p.lr_max}), got {p.lr_min}")
+    choice(p.lr_schedule, ("linear", "kl_adaptive", "constant"), "ppo.lr_schedule")
+    choice(p.task_weighting, ("task", "sample"), "ppo.task_weighting")
+
+    for i, w in enumerate(e.walkers):
+        choice(w, WALKERS, f"env.walkers[{i}]")
+    need(len(set(e.walkers)) == len(e.walkers), "env.walkers", f"names a walker twice: {e.walkers}")
+    for i, x in enumerate(e.xml_files):
+        need(Path(x).is_file(), f"env.xml_files[{i}]", f"no such MJCF file {x!r}")
+    need(e.num_tasks > 0, "env.walkers", "no bodies to train on (env.walkers and env.xml_files are both empty)")
+    need(e.envs_per_walker > 0, "env.envs_per_walker", f"must be positive, got {e.envs_per_walker}")
+
+    need(t.total_steps > 0, "train.total_steps", f"must be a positive number of env steps, got {t.total_steps}")
+    need(t.torch_threads > 0, "train.torch_threads", f"must be positive, got {t.torch_threads}")
+    need(t.checkpoint_every > 0, "train.checkpoint_every", f"must be positive, got {t.checkpoint_every}")
+    need(t.keep_checkpoints > 0, "train.keep_checkpoints", f"must be positive, got {t.keep_checkpoints}")
+    need(t.seed >= 0, "train.seed", f"must be non-negative, got {t.seed}")
+    if cfg.wandb.mode is not None:
+        choice(cfg.wandb.mode, ("online", "offline", "disabled"), "wandb.mode")
+
+
+def parse_override(text: str) -> tuple[list[str], Any]:
+    """``"ppo.lr=1e-4"`` → ``(["ppo", "lr"], 0.0001)``; the value is read as YAML."""
+    if "=" not in text:
+        raise ConfigError(f"{text}: an override must look like section.key=value")
+    key, raw = text.split("=", 1)
+    path = key.strip().split(".")
+    if not all(path):
+        raise ConfigError(f"{key}: malformed dotted key")
+    try:
+        value = yaml.safe_load(raw) if raw.strip() else ""
+    except yaml.YAMLError as exc:
+        raise ConfigError(f"{key}: cannot read value {raw!r}: {exc}") from exc
+    # "1e-4" is a string to YAML 1.1 (no dot in the mantissa); read such numbers as floats.
+    if isinstance(value, str):
+        try:
+            value = float(value) if any(c in value.lower() for c in "e.") and value.strip() else value
+        except ValueError:
+            pass
+    return path, value
+
+
+def apply_overrides(data: dict[str, Any], overrides: list[str]) -> dict[str, Any]:
+    """Set each dotted override in a copy of the raw mapping (validation happens in :func:`config_from_dict`)."""
+    data = yaml.safe_load(yaml.safe_dump(data)) or {}  # deep copy of plain data
+    for text in overrides:
+        path, value = parse_override(text)
+        node = data
+        for i, part in enumerate(path[:-1]):
+            child = node.setdefault(part, {})
+            if not isinstance(child, dict):
+                raise ConfigError(f"{'.'.join(path[: i + 1])}: is not a section, cannot set {'.'.join(path)}")
+            node = child
+        node[path[-1]] = value
+    return data
+
+
+def config_from_dict(data: dict[str, Any] | None, overrides: list[str] | None = None) -> Config:
+    """Build and validate a :class:`Config` from plain data (a parsed YAML file)."""
+    data = apply_overrides(data or {}, overrides or [])
+    cfg = _build(Config, data, "")
+    _check_values(cfg)
+    return cfg
+
+
+def _yaml_safe(obj: Any) -> Any:
+    return yaml.safe_load(yaml.safe_dump(obj))
+
+
+def load_config(path: str | Path, overrides: list[str] | None = None) -> Config:
+    """Read a YAML config file, apply dotted overrides, and validate everything."""
+    path = Path(path)
+    if not path.is_file():
+        raise ConfigError(f"{path}: no such config file")
+    with open(path) as f:
+        try:
+            data = yaml.safe_load(f)
+        except yaml.YAMLError as exc:
+            raise ConfigError(f"{path}: not valid YAML: {exc}") from exc
+    if data is not None and not isinstance(data, dict):
+        raise ConfigError(f"{path}: the top level must be a mapping of sections")
+    try:
+        return config_from_dict(data, overrides)
+    except ConfigError as exc:
+        raise ConfigError(f"{exc} (in {path})") from None
+
+
+def save_config(cfg: Config, path: str | Path) -> None:
+    """Write the resolved config as YAML (readable back with :func:`load_config`)."""
+    with open(path, "w") as f:
+        yaml.safe_dump(_yaml_safe(cfg.to_dict()), f, sort_keys=False)
+
+
+__all__ = [
+    "Config",
+    "ConfigError",
+    "EnvConfig",
+    "PPOConfig",
+    "TrainConfig",
+    "WandbConfig",
+    "apply_overrides",
+    "config_from_dict",
+    "load_config",
+    "save_config",
+]

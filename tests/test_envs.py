@@ -1,0 +1,153 @@
+"""The gymnasium environments: registration, rewards from their terms, terminations, model scaling."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import gymnasium as gym
+import mujoco
+import numpy as np
+import pytest
+from gymnasium.utils.env_checker import check_env
+
+import mtnerve
+from mtnerve import WALKER_SPECS, WALKERS, MorphologyError, WalkerEnv
+
+GYM_ASSETS = Path(gym.__file__).parent / "envs" / "mujoco" / "assets"
+OBS = {"HalfHumanoid": 17, "Hopper": 11, "Horse": 19, "Ostrich": 21, "Wolf": 29}
+JOINTS = {"HalfHumanoid": 6, "Hopper": 3, "Horse": 7, "Ostrich": 8, "Wolf": 12}
+
+
+def test_walkers_lists_the_five_names_and_ids_are_registered():
+    assert set(mtnerve.WALKERS) == set(OBS)
+    for w in WALKERS:
+        assert f"mtnerve/Walker-{w}-v0" in gym.registry
+    assert "mtnerve/Walker-v0" in gym.registry
+
+
+@pytest.mark.parametrize("walker", WALKERS)
+def test_thousand_random_steps(walker):
+    env = gym.make(f"mtnerve/Walker-{walker}-v0")
+    obs, _ = env.reset(seed=0)
+    assert obs.shape == (OBS[walker],) and env.observation_space.contains(obs)
+    morph = env.unwrapped.morphology
+    assert morph.num_nodes("root") == 1 and morph.num_nodes("joint") == JOINTS[walker]
+    env.action_space.seed(0)
+    episodes = 0
+    for _ in range(1000):
+        obs, reward, terminated, truncated, info = env.step(env.action_space.sample())
+        assert np.isfinite(obs).all() and np.isfinite(reward)
+        assert np.all(np.abs(obs[morph.obs_is_vel]) <= 10.0)
+        if terminated or truncated:
+            episodes += 1
+            obs, _ = env.reset()
+    env.close()
+
+
+@pytest.mark.parametrize("walker", WALKERS)
+def test_gymnasium_check_env_passes(walker):
+    check_env(gym.make(f"mtnerve/Walker-{walker}-v0").unwrapped, skip_render_check=True)
+
+
+@pytest.mark.parametrize("walker", WALKERS)
+def test_reward_of_a_scripted_step_equals_the_formula(walker):
+    env = WalkerEnv(walker)
+    env.reset(seed=1)
+    action = np.linspace(-0.8, 0.9, env.action_space.shape[0]).astype(np.float32)
+    x0 = env.data.qpos[0]
+    _, reward, terminated, _, info = env.step(action)
+    x1 = env.data.qpos[0]  # rootx is the first joint of every walker
+    c = WALKER_SPECS[walker].ctrl_cost
+    assert info["reward_forward"] == pytest.approx((x1 - x0) / 0.008)
+    assert info["reward_ctrl"] == pytest.approx(-c * float(np.sum(action.astype(np.float64) ** 2)))
+    assert info["reward_alive"] == (0.0 if terminated else 1.0)
+    assert reward == pytest.approx(info["reward_forward"] + info["reward_alive"] + info["reward_ctrl"])
+
+
+@pytest.mark.parametrize("walker", WALKERS)
+def test_a_standing_body_under_zero_action_does_not_terminate_at_first(walker):
+    env = WalkerEnv(walker)
+    env.reset(seed=0)
+    for step in range(20):
+        _, _, terminated, _, _ = env.step(np.zeros(env.action_space.shape, dtype=np.float32))
+        assert not terminated, f"{walker} terminated at step {step} while standing"
+
+
+@pytest.mark.parametrize("walker", WALKERS)
+def test_a_body_dropped_on_its_back_terminates(walker):
+    env = WalkerEnv(walker)
+    env.reset(seed=0)
+    qpos = env.init_qpos.copy()
+    qpos[env.morphology.pitch_qpos] = -1.6  # tipped over backwards
+    qvel = np.zeros(env.model.nv)
+    env.data.qpos[:], env.data.qvel[:] = qpos, qvel
+    mujoco.mj_forward(env.model, env.data)
+    terminated = False
+    for _ in range(200):
+        _, _, terminated, _, _ = env.step(np.zeros(env.action_space.shape, dtype=np.float32))
+        if terminated:
+            break
+    assert terminated
+
+
+@pytest.mark.parametrize("walker", WALKERS)
+def test_mass_and_strength_scale_edit_the_model(walker):
+    base = WalkerEnv(walker)
+    heavy = WalkerEnv(walker, mass_scale=1.5, strength_scale=0.5)
+    assert heavy.total_mass() == pytest.approx(1.5 * base.total_mass())
+    np.testing.assert_allclose(heavy.model.body_inertia, 1.5 * base.model.body_inertia)
+    np.testing.assert_allclose(heavy.model.actuator_gear[:, 0], 0.5 * base.model.actuator_gear[:, 0])
+    # The scaled model really moves differently under the same actions.
+    final = []
+    for env in (base, heavy):
+        env.reset(seed=3)
+        for _ in range(10):
+            obs, *_ = env.step(np.full(env.action_space.shape, 0.5, dtype=np.float32))
+        final.append(obs)
+    assert not np.allclose(final[0], final[1])
+
+
+def test_bad_scales_and_walkers_are_refused():
+    with pytest.raises(ValueError, match="mass_scale"):
+        WalkerEnv("Hopper", mass_scale=0.0)
+    with pytest.raises(ValueError, match="unknown walker 'Snake'"):
+        WalkerEnv("Snake")
+    with pytest.raises(ValueError, match="walker= .* or xml_file="):
+        WalkerEnv()
+
+
+@pytest.mark.parametrize("file", ["hopper.xml", "walker2d_v5.xml", "half_cheetah.xml", "ant.xml"])
+def test_generic_env_drives_foreign_mjcf_files(file):
+    env = gym.make("mtnerve/Walker-v0", xml_file=str(GYM_ASSETS / file))
+    obs, _ = env.reset(seed=0)
+    assert obs.shape == (env.unwrapped.morphology.obs_dim,)
+    for _ in range(50):
+        obs, reward, terminated, truncated, _ = env.step(env.action_space.sample())
+        assert np.isfinite(obs).all()
+    check_env(env.unwrapped, skip_render_check=True)
+
+
+def test_generic_env_on_an_unsupported_file_names_it():
+    with pytest.raises(MorphologyError, match="reacher.xml"):
+        gym.make("mtnerve/Walker-v0", xml_file=str(GYM_ASSETS / "reacher.xml"))
+
+
+def test_same_seed_same_episode():
+    def run(seed):
+        env = WalkerEnv("Hopper")
+        obs, _ = env.reset(seed=seed)
+        out = [obs]
+        for _ in range(20):
+            out.append(env.step(np.full(3, 0.3, dtype=np.float32))[0])
+        return np.stack(out)
+
+    np.testing.assert_array_equal(run(7), run(7))
+    assert not np.array_equal(run(7), run(8))
+
+
+def test_rgb_array_render_gives_an_image():
+    env = WalkerEnv("Hopper", render_mode="rgb_array", width=64, height=48)
+    env.reset(seed=0)
+    frame = env.render()
+    env.close()
+    assert frame.shape == (48, 64, 3) and frame.dtype == np.uint8 and frame.std() > 0

@@ -1,0 +1,74 @@
+"""Control steps per second of each walker environment against raw ``mujoco.mj_step`` on the same model.
+
+Both run in this one process, interleaved over several rounds (the machine is shared and noisy, so
+the ratio is the figure to trust, not the absolute rate). The environment is the registered one from
+``gym.make`` (with its TimeLimit wrapper), stepped with pre-drawn random actions and reset on episode
+end; raw is ``frame_skip`` calls of ``mj_step`` per control step with the same actions.
+
+Last line: ``env_over_raw=<lowest ratio over the five walkers>``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+
+import gymnasium as gym
+import mujoco
+import numpy as np
+
+import mtnerve
+
+
+def env_rate(env: gym.Env, actions: np.ndarray) -> float:
+    env.reset(seed=0)
+    t0 = time.perf_counter()
+    for a in actions:
+        _, _, terminated, truncated, _ = env.step(a)
+        if terminated or truncated:
+            env.reset()
+    return len(actions) / (time.perf_counter() - t0)
+
+
+def raw_rate(model: mujoco.MjModel, data: mujoco.MjData, actions: np.ndarray, frame_skip: int) -> float:
+    mujoco.mj_resetData(model, data)
+    t0 = time.perf_counter()
+    for a in actions:
+        data.ctrl[:] = a
+        for _ in range(frame_skip):
+            mujoco.mj_step(model, data)
+    return len(actions) / (time.perf_counter() - t0)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--steps", type=int, default=3000, help="control steps per measurement")
+    parser.add_argument("--rounds", type=int, default=3, help="interleaved rounds; the median is reported")
+    args = parser.parse_args()
+
+    rows = []
+    for walker in mtnerve.WALKERS:
+        env = gym.make(mtnerve.env_id(walker))
+        inner = env.unwrapped
+        model, data = mujoco.MjModel.from_xml_path(str(mtnerve.WALKER_SPECS[walker].xml_path)), None
+        data = mujoco.MjData(model)
+        actions = np.random.default_rng(0).uniform(-1, 1, (args.steps, inner.action_space.shape[0])).astype(np.float32)
+        env_rate(env, actions[:200])  # warm-up
+        envs, raws = [], []
+        for _ in range(args.rounds):
+            envs.append(env_rate(env, actions))
+            raws.append(raw_rate(model, data, actions, inner.frame_skip))
+        e, r = statistics.median(envs), statistics.median(raws)
+        rows.append((walker, e, r, e / r))
+        env.close()
+
+    print(f"{'walker':<14}{'env steps/s':>14}{'raw steps/s':>14}{'env/raw':>10}")
+    for walker, e, r, ratio in rows:
+        print(f"{walker:<14}{e:>14.0f}{r:>14.0f}{ratio:>10.2f}")
+    print("(raw = mj_step calls per second / frame skip 4, same model, same actions, one process)")
+    print(f"env_over_raw={min(row[3] for row in rows):.2f}")
+
+
+if __name__ == "__main__":
+    main()
