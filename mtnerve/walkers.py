@@ -7,6 +7,7 @@ of dm_control's ``suite/walker.py`` beside ``walker.xml``.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -53,6 +54,33 @@ class WalkerSpec:
         return f"mtnerve/Walker-{self.name}-v0"
 
 
+def unhealthy_check(
+    rule: TerminationRule, model: mujoco.MjModel, root_body: int, pitch_qpos: int | None
+) -> Callable[[mujoco.MjData], bool]:
+    """A fast test of ``rule`` for one model: site ids and bounds are looked up once here, because the
+    test runs every control step. Site heights come from ``data.site_xpos``, which ``mj_step`` leaves
+    one substep behind; that is fine for a termination test."""
+    sites = np.array([model.site(name).id for name in rule.min_site_z], dtype=np.int64)
+    site_low = np.array(list(rule.min_site_z.values()), dtype=np.float64)
+    z_low, z_high = rule.torso_z_range if rule.torso_z_range is not None else (-np.inf, np.inf)
+    max_pitch = rule.max_abs_pitch if (rule.max_abs_pitch is not None and pitch_qpos is not None) else None
+    max_state = rule.max_abs_state
+
+    def unhealthy(data: mujoco.MjData) -> bool:
+        qpos, qvel = data.qpos, data.qvel
+        if not (np.isfinite(qpos).all() and np.isfinite(qvel).all()):
+            return True
+        if max_state is not None and (np.abs(qpos[2:]).max(initial=0.0) >= max_state or np.abs(qvel).max() >= max_state):
+            return True
+        if not (z_low < data.xpos[root_body, 2] < z_high):
+            return True
+        if max_pitch is not None and abs(qpos[pitch_qpos]) >= max_pitch:
+            return True
+        return bool(len(sites) and np.any(data.site_xpos[sites, 2] <= site_low))
+
+    return unhealthy
+
+
 def is_unhealthy(
     rule: TerminationRule,
     model: mujoco.MjModel,
@@ -60,26 +88,10 @@ def is_unhealthy(
     root_body: int,
     pitch_qpos: int | None,
 ) -> bool:
-    """Whether ``data`` breaks ``rule``. Site heights are read from ``data.site_xpos``, so the caller
-    must have run at least ``mj_kinematics`` (``mj_step`` leaves them one substep behind, which is
-    fine for a termination test)."""
-    state = np.concatenate([data.qpos, data.qvel])
-    if not np.isfinite(state).all():
-        return True
-    if rule.max_abs_state is not None and np.any(np.abs(state[2:]) >= rule.max_abs_state):
-        return True
-    if rule.torso_z_range is not None:
-        z = data.xpos[root_body, 2]
-        low, high = rule.torso_z_range
-        if not (low < z < high):
-            return True
-    if rule.max_abs_pitch is not None and pitch_qpos is not None:
-        if abs(data.qpos[pitch_qpos]) >= rule.max_abs_pitch:
-            return True
-    for site, low in rule.min_site_z.items():
-        if data.site(site).xpos[2] <= low:
-            return True
-    return False
+    """Whether ``data`` breaks ``rule`` (a one-off check; environments keep an :func:`unhealthy_check`).
+
+    The ``max_abs_state`` bound applies to ``concat(qpos, qvel)[2:]``, as in gymnasium's Hopper."""
+    return unhealthy_check(rule, model, root_body, pitch_qpos)(data)
 
 
 # Values below are tuned to the geometry of our own files in morphologies/ (see the fact sheet for

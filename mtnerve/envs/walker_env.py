@@ -20,7 +20,7 @@ import mujoco
 import numpy as np
 
 from mtnerve.morphology import QVEL_CLIP, Morphology, MorphologyError
-from mtnerve.walkers import WALKER_SPECS, TerminationRule, is_unhealthy
+from mtnerve.walkers import WALKER_SPECS, TerminationRule, unhealthy_check
 
 
 class WalkerEnv(gym.Env):
@@ -102,10 +102,13 @@ class WalkerEnv(gym.Env):
         self.dt = self.model.opt.timestep * self.frame_skip
         self._root_body = self.morphology.nodes[0].body_id
         self._state_index = self.morphology.obs_state_index
-        self._vel_entries = np.flatnonzero(self.morphology.obs_is_vel)
+        is_vel = self.morphology.obs_is_vel
+        self._obs_low = np.where(is_vel, -QVEL_CLIP, -np.inf)
+        self._obs_high = np.where(is_vel, QVEL_CLIP, np.inf)
         self.init_qpos = self.model.qpos0.copy()
         self.init_qvel = np.zeros(self.model.nv)
         self._x_start = 0.0
+        self._unhealthy = unhealthy_check(self.termination, self.model, self._root_body, self.morphology.pitch_qpos)
 
         obs_dim = self.morphology.obs_dim
         self.observation_space = gym.spaces.Box(-np.inf, np.inf, shape=(obs_dim,), dtype=np.float32)
@@ -137,11 +140,11 @@ class WalkerEnv(gym.Env):
     def _obs(self) -> np.ndarray:
         state = np.concatenate([self.data.qpos, self.data.qvel])
         obs = state[self._state_index]
-        obs[self._vel_entries] = np.clip(obs[self._vel_entries], -QVEL_CLIP, QVEL_CLIP)
+        np.clip(obs, self._obs_low, self._obs_high, out=obs)  # ±QVEL_CLIP on velocities, nothing else
         return obs.astype(np.float32)
 
     def is_healthy(self) -> bool:
-        return not is_unhealthy(self.termination, self.model, self.data, self._root_body, self.morphology.pitch_qpos)
+        return not self._unhealthy(self.data)
 
     # ------------------------------------------------------------------ gymnasium API
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
