@@ -28,21 +28,14 @@
       <site name="torso_front" pos="0.5 0 0" size="0.02"/>
       <site name="torso_back" pos="-0.5 0 0" size="0.02"/>
 
-      <body name="neck_body" pos="0.5 0 0">
-        <joint name="neck" range="-30 30" stiffness="120" damping="3"/>
-        <geom name="neck_geom" fromto="0 0 0 0.15 0 0.4" size="0.04"/>
-        <geom name="head_geom" fromto="0.15 0 0.4 0.4 0 0.3" size="0.05"/>
-        <site name="head_tip" pos="0.446 0 0.281" size="0.02"/>
-      </body>
-
       <body name="back_thigh_body" pos="-0.5 0 0">
-        <joint name="back_thigh" range="-60 45" stiffness="380" damping="9.5"/>
+        <joint name="back_thigh" range="-60 45" stiffness="460" damping="11.5"/>
         <geom name="back_thigh_geom" fromto="0 0 0 0.1 0 -0.45"/>
         <body name="back_leg_body" pos="0.1 0 -0.45">
-          <joint name="back_leg" range="-45 60" stiffness="290" damping="7.25"/>
+          <joint name="back_leg" range="-45 60" stiffness="350" damping="8.75"/>
           <geom name="back_leg_geom" fromto="0 0 0 -0.15 0 -0.45"/>
           <body name="back_foot_body" pos="-0.15 0 -0.45">
-            <joint name="back_foot" range="-45 45" stiffness="190" damping="4.75"/>
+            <joint name="back_foot" range="-45 45" stiffness="230" damping="5.75"/>
             <geom name="back_foot_geom" class="foot" fromto="0 0 0 0.05 0 -0.3"/>
             <site name="back_foot_tip" pos="0.05 0 -0.346" size="0.01"/>
           </body>
@@ -61,6 +54,13 @@
             <site name="front_foot_tip" pos="0.05 0 -0.346" size="0.01"/>
           </body>
         </body>
+      </body>
+
+      <body name="neck_body" pos="0.5 0 0">
+        <joint name="neck" range="-30 30" stiffness="120" damping="3"/>
+        <geom name="neck_geom" fromto="0 0 0 0.1 0 0.45" size="0.04"/>
+        <geom name="head_geom" fromto="0.1 0 0.45 0.35 0 0.4" size="0.05"/>
+        <site name="head_tip" pos="0.399 0 0.390" size="0.02"/>
       </body>
     </body>
   </worldbody>

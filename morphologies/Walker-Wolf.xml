@@ -29,13 +29,13 @@
       <site name="torso_back" pos="-0.5 0 0" size="0.02"/>
 
       <body name="back_right_thigh_body" pos="-0.5 0.1 0">
-        <joint name="back_right_thigh" range="-60 45" stiffness="380" damping="9.5"/>
+        <joint name="back_right_thigh" range="-60 45" stiffness="460" damping="11.5"/>
         <geom name="back_right_thigh_geom" fromto="0 0 0 0.1 0 -0.45" rgba="0.5 0.5 0.55 1"/>
         <body name="back_right_leg_body" pos="0.1 0 -0.45">
-          <joint name="back_right_leg" range="-45 60" stiffness="290" damping="7.25"/>
+          <joint name="back_right_leg" range="-45 60" stiffness="350" damping="8.75"/>
           <geom name="back_right_leg_geom" fromto="0 0 0 -0.15 0 -0.45" rgba="0.5 0.5 0.55 1"/>
           <body name="back_right_foot_body" pos="-0.15 0 -0.45">
-            <joint name="back_right_foot" range="-45 45" stiffness="190" damping="4.75"/>
+            <joint name="back_right_foot" range="-45 45" stiffness="230" damping="5.75"/>
             <geom name="back_right_foot_geom" class="foot" fromto="0 0 0 0.05 0 -0.3"/>
             <site name="back_right_foot_tip" pos="0.05 0 -0.346" size="0.01"/>
           </body>
@@ -43,13 +43,13 @@
       </body>
 
       <body name="back_left_thigh_body" pos="-0.5 -0.1 0">
-        <joint name="back_left_thigh" range="-60 45" stiffness="380" damping="9.5"/>
+        <joint name="back_left_thigh" range="-60 45" stiffness="460" damping="11.5"/>
         <geom name="back_left_thigh_geom" fromto="0 0 0 0.1 0 -0.45" rgba="0.38 0.38 0.42 1"/>
         <body name="back_left_leg_body" pos="0.1 0 -0.45">
-          <joint name="back_left_leg" range="-45 60" stiffness="290" damping="7.25"/>
+          <joint name="back_left_leg" range="-45 60" stiffness="350" damping="8.75"/>
           <geom name="back_left_leg_geom" fromto="0 0 0 -0.15 0 -0.45" rgba="0.38 0.38 0.42 1"/>
           <body name="back_left_foot_body" pos="-0.15 0 -0.45">
-            <joint name="back_left_foot" range="-45 45" stiffness="190" damping="4.75"/>
+            <joint name="back_left_foot" range="-45 45" stiffness="230" damping="5.75"/>
             <geom name="back_left_foot_geom" class="foot" fromto="0 0 0 0.05 0 -0.3"/>
             <site name="back_left_foot_tip" pos="0.05 0 -0.346" size="0.01"/>
           </body>
