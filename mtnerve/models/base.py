@@ -30,12 +30,14 @@ class PolicyOutput:
 
     mean: ``(k_i, A_i)`` action means in the body's actuator order.
     log_std: ``(A_i,)`` state-independent log standard deviations.
-    value: ``(k_i,)`` state values, or ``None`` when not asked for (or not available for an unseen body).
+    value: ``(k_i,)`` state values, or ``None`` when not asked for. A model whose value function is
+        per task (NerveNet with ``value="mlp"``) puts ``None`` in the list for a group whose body it
+        was not built for, and tensors for the others.
     """
 
     mean: list[Tensor]
     log_std: list[Tensor]
-    value: list[Tensor] | None
+    value: list[Tensor | None] | None
 
 
 class Policy(nn.Module, ABC):

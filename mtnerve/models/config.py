@@ -16,21 +16,27 @@ class ModelConfig:
         layers), "mlp_aggregation" (per-element 1×h input vectors summed, shared above).
     hidden: node state size d of the GNN; hidden width of the MLPs is ``mlp_layers``.
     propagation_steps: T rounds of message passing (treenet uses 1).
-    message: "mlp" (tanh MLP per edge type) or "attention" (a graph-attention layer per edge type).
+    message: "mlp" (tanh MLP per edge type) or "attention" (a single-head graph-attention layer per edge
+        type, GAT-style; its softmax-weighted sum replaces ``aggregation``, which it ignores).
     message_layers: hidden sizes of each message MLP before its output of size d ([] = one linear + tanh).
-    aggregation: "mean", "sum" or "max" over incoming messages.
+    aggregation: "mean", "sum" or "max" over the incoming messages of each edge type (0 where a node has
+        none); the per-edge-type results arriving at a node are then summed.
     update: "gru" (a GRU cell per node type) or "mlp".
     input_layers: hidden sizes of the per-node-type input MLP before the state of size d.
-    output: "shared" (one output MLP for every joint) or "per_stem" (one per joint name stem).
+    output: "shared" (one output MLP for every joint) or "per_stem" (one per joint name stem seen in the
+        training bodies; a body with another stem is refused with a clear error).
     output_layers: hidden sizes of the output MLP.
     log_std: "shared" (one scalar for all joints) or "per_stem" (one per joint stem); state-independent.
     init_log_std: initial value of the log std.
-    value: "mlp" (an MLP per task on the flat observation, NerveNet-MLP), "gnn" (a separate GNN read out
-        at the root, NerveNet-2) or "shared" (the policy GNN read out at the root, NerveNet-1).
-    value_readout: "root" (the root's final state) or "pool" (mean of each node type's states, concatenated).
+    value: "mlp" (an MLP per task on the flat observation, NerveNet-MLP; no value for an unseen body),
+        "gnn" (a separate GNN read out at the root, NerveNet-2) or "shared" (the policy GNN read out at
+        the root, NerveNet-1). The MLP baselines always use their own value networks.
+    value_readout: "root" (the root's final state) or "pool" (mean of each node type's states, concatenated);
+        used by value "gnn" and "shared".
     value_layers: hidden sizes of the value MLP (or of the value readout MLP).
     mlp_layers: hidden sizes of the MLP baselines.
-    body_nodes: build the graphs with body nodes as well as joint nodes.
+    body_nodes: build the graphs with body nodes as well as joint nodes (a Morphology read without them is
+        re-read from its MJCF source; the observation layout is the same).
     """
 
     kind: str = "nervenet"

@@ -1,0 +1,32 @@
+"""Policy/value models behind one interface (:class:`Policy`), chosen by :class:`ModelConfig`."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+from mtnerve.models.base import Body, Policy, PolicyOutput, gaussian_entropy, gaussian_log_prob
+from mtnerve.models.config import MODEL_KINDS, ModelConfig
+from mtnerve.models.mlp import MLPAggregation, MLPPolicy, MLPSharing
+from mtnerve.models.nervenet import NerveNet, TreeNet
+from mtnerve.morphology import Morphology
+
+MODEL_CLASSES: dict[str, type[Policy]] = {
+    "nervenet": NerveNet,
+    "treenet": TreeNet,
+    "mlp": MLPPolicy,
+    "mlp_sharing": MLPSharing,
+    "mlp_aggregation": MLPAggregation,
+}
+
+
+def build_model(cfg: ModelConfig, morphologies: Sequence[Morphology]) -> Policy:
+    """The model ``cfg.kind`` over the training bodies ``morphologies`` (task ``i`` = ``morphologies[i]``)."""
+    if cfg.kind not in MODEL_CLASSES:
+        raise ValueError(f"ModelConfig.kind must be one of {MODEL_KINDS}, got {cfg.kind!r}")
+    return MODEL_CLASSES[cfg.kind](cfg, list(morphologies))
+
+
+__all__ = [
+    "Body", "MODEL_CLASSES", "MODEL_KINDS", "MLPAggregation", "MLPPolicy", "MLPSharing", "ModelConfig",
+    "NerveNet", "Policy", "PolicyOutput", "TreeNet", "build_model", "gaussian_entropy", "gaussian_log_prob",
+]  # fmt: skip

@@ -1,0 +1,418 @@
+"""NerveNet (Wang et al., ICLR 2018): one graph network that drives any body, and TreeNet.
+
+Each node type has an input model (features → state ``h⁰`` of size ``d``); T propagation steps each
+send a message per edge type from every source node, aggregate the messages arriving at each node
+and update the node's state (a GRU cell per node type by default); one output network maps each
+joint's final state to that joint's action mean. Propagation and output weights are shared by every
+body, so the policy has no body-specific parameter except an optional per-task value MLP.
+
+Aggregation: messages of one edge type are reduced per destination node by ``mean`` / ``sum`` /
+``max`` (0 for a node with no incoming edge of that type); the results of the edge types that end
+at a node type are then **summed** (as PyG's ``HeteroConv(aggr="sum")``), so a joint gets "its
+parent's message + the mean of its children's messages" under mean aggregation.
+
+The whole mixed-body batch is one :class:`~mtnerve.graph.GraphBatch`. Mean and sum aggregation are
+one ``index_select`` + ``index_add_`` over a single message table of every edge type, with the
+inverse in-degree precomputed per batch structure (the graphs are fixed, so this never changes).
+
+TreeNet (the paper's baseline) is the same network on a star graph (root ↔ every joint) with one
+propagation step.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import Tensor, nn
+
+from mtnerve.graph import GraphBatch, GraphBatchCache, star_edge_types
+from mtnerve.models.base import Body, Policy, PolicyOutput
+from mtnerve.models.config import ModelConfig
+from mtnerve.models.layers import POLICY_GAIN, VALUE_GAIN, mlp, ortho_linear
+from mtnerve.morphology import NODE_FEATURES, Morphology
+
+EdgeType = tuple[str, str, str]
+
+MESSAGES = ("mlp", "attention")
+AGGREGATIONS = ("mean", "sum", "max")
+UPDATES = ("gru", "mlp")
+OUTPUTS = ("shared", "per_stem")
+LOG_STDS = ("shared", "per_stem")
+VALUES = ("mlp", "gnn", "shared")
+READOUTS = ("root", "pool")
+
+
+def _key(et: EdgeType) -> str:
+    return "__".join(et)
+
+
+def _check(name: str, value: str, allowed: Sequence[str]) -> None:
+    if value not in allowed:
+        raise ValueError(f"ModelConfig.{name} must be one of {tuple(allowed)}, got {value!r}")
+
+
+class EdgeAttention(nn.Module):
+    """Single-head graph attention for one edge type (GAT-style, written here to stay inside the
+    fused batch layout): ``z_u = W h_u``, ``e_uv = LeakyReLU(a·z_u + b·h_v)``,
+    ``out_v = tanh(Σ_u softmax_v(e)_uv z_u)`` over the incoming edges of ``v`` (0 if none)."""
+
+    def __init__(self, d: int) -> None:
+        super().__init__()
+        self.lin = ortho_linear(d, d)
+        self.att_src = nn.Parameter(torch.zeros(d))
+        self.att_dst = nn.Parameter(torch.zeros(d))
+        nn.init.normal_(self.att_src, std=d**-0.5)
+        nn.init.normal_(self.att_dst, std=d**-0.5)
+
+    def forward(self, h_src: Tensor, h_dst: Tensor, src: Tensor, dst: Tensor) -> Tensor:
+        """h_src ``(N_s, d)``, h_dst ``(N_d, d)``, src/dst ``(E,)`` → ``(N_d, d)``."""
+        z = self.lin(h_src)
+        score = nn.functional.leaky_relu((z @ self.att_src)[src] + (h_dst @ self.att_dst)[dst], 0.2)
+        n_dst = h_dst.shape[0]
+        peak = torch.full((n_dst,), -torch.inf, dtype=score.dtype).scatter_reduce(0, dst, score, "amax")
+        w = torch.exp(score - peak[dst])
+        denom = torch.zeros(n_dst, dtype=w.dtype).index_add_(0, dst, w)
+        alpha = w / denom[dst]
+        out = torch.zeros_like(h_dst).index_add_(0, dst, z[src] * alpha[:, None])
+        return torch.tanh(out)
+
+
+class GraphNetwork(nn.Module):
+    """Input models, T propagation steps and per-node-type updates over a :class:`GraphBatch`.
+
+    ``forward(gb, x) → {type: (N_t, d)}`` final states of the node types in ``outputs``, for
+    ``x = {type: (N_t, F_t)}``. Weights are shared across the T steps (as in NerveNet and GGNN).
+
+    Only what can reach an output is built and run: working back from ``outputs``, step ``s`` updates
+    the node types whose states step ``s + 1`` reads (TreeNet's single step, for instance, never
+    updates the root unless a value readout reads it). So every parameter gets a gradient, and the
+    last step skips updates nobody reads.
+    """
+
+    def __init__(
+        self,
+        cfg: ModelConfig,
+        node_types: Sequence[str],
+        edge_types: Sequence[EdgeType],
+        steps: int,
+        outputs: Sequence[str] = ("joint",),
+    ) -> None:
+        super().__init__()
+        if steps < 1:
+            raise ValueError(f"propagation_steps must be at least 1, got {steps}")
+        d = cfg.hidden
+        self.d = d
+        self.steps = steps
+        self.message_kind = cfg.message
+        self.aggregation = cfg.aggregation
+        self.update_kind = cfg.update
+        self.outputs = tuple(t for t in node_types if t in outputs)
+
+        # Work back from the outputs: which types each step updates, which edges it uses.
+        updated: list[tuple[str, ...]] = [()] * steps
+        live = set(self.outputs)
+        used_edges: set[EdgeType] = set()
+        for step in reversed(range(steps)):
+            updated[step] = tuple(t for t in node_types if t in live)
+            into = [et for et in edge_types if et[2] in live]
+            used_edges |= set(into)
+            live |= {et[0] for et in into}
+        self.updated = updated
+        self.node_types = tuple(t for t in node_types if t in live)  # states entering step 0
+        self.edge_types = tuple(et for et in edge_types if et in used_edges)
+        update_types = sorted({t for u in updated for t in u}, key=list(node_types).index)
+        # Outgoing edge types of each source type, in a fixed order: row j of a source's message block.
+        self.out_edges = {t: [et for et in self.edge_types if et[0] == t] for t in self.node_types}
+        self.fused = cfg.message == "mlp" and not cfg.message_layers
+
+        self.input = nn.ModuleDict(
+            {t: mlp(len(NODE_FEATURES[t]), cfg.input_layers, d, out_activation=True) for t in self.node_types}
+        )
+        if cfg.message == "attention":
+            self.message = nn.ModuleDict({_key(et): EdgeAttention(d) for et in self.edge_types})
+        elif self.fused:  # one Linear per source type computes the messages of all its edge types
+            self.message = nn.ModuleDict(
+                {t: nn.Sequential(ortho_linear(d, d * len(es)), nn.Tanh()) for t, es in self.out_edges.items() if es}
+            )
+        else:
+            self.message = nn.ModuleDict(
+                {_key(et): mlp(d, cfg.message_layers, d, out_activation=True) for et in self.edge_types}
+            )
+        if cfg.update == "gru":
+            self.update = nn.ModuleDict({t: nn.GRUCell(d, d) for t in update_types})
+        else:
+            self.update = nn.ModuleDict({t: nn.Sequential(ortho_linear(2 * d, d), nn.Tanh()) for t in update_types})
+
+    # ------------------------------------------------------------------ fixed index plans
+    def _plan(self, gb: GraphBatch, dst_types: tuple[str, ...]) -> dict:
+        """Index tensors for one step that updates ``dst_types`` (cached in ``gb.derived``).
+
+        Each source type's message block has one row per (source node, outgoing edge type); the
+        step's output stacks the ``dst_types`` rows. Per source type: the block rows each edge reads,
+        the output row it adds to and its weight (1 / in-degree for mean, 1 for sum)."""
+        key = ("mp", id(self), dst_types)
+        plan = gb.derived.get(key)
+        if plan is not None:
+            return plan
+        n = gb.num_nodes
+        edges = [et for et in self.edge_types if et[2] in dst_types]
+        dst_base, acc = {}, 0
+        for t in dst_types:
+            dst_base[t] = acc
+            acc += n[t]
+        by_source, per_type = {}, {}
+        for t in self.node_types:
+            mine = [et for et in edges if et[0] == t]
+            if not mine:
+                continue
+            sizes = [gb.np_edge_index[et].shape[1] for et in mine]
+            offs = np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64).tolist()
+            src = np.empty(offs[-1], dtype=np.int64)
+            dst = np.empty(offs[-1], dtype=np.int64)
+            w = np.ones(offs[-1], dtype=np.float32)
+            n_out = len(self.out_edges[t])
+            for i, et in enumerate(mine):
+                a, b = offs[i], offs[i + 1]
+                ei = gb.np_edge_index[et]
+                np.multiply(ei[0], n_out, out=src[a:b])
+                src[a:b] += self.out_edges[t].index(et)
+                np.add(ei[1], dst_base[et[2]], out=dst[a:b])
+                if self.aggregation == "mean":
+                    w[a:b] = gb.inv_deg[et]
+                if self.aggregation == "max" or self.message_kind == "attention":
+                    # (rows of the source's message block, type-local targets, type-local sources)
+                    per_type[et] = (torch.from_numpy(src[a:b]), torch.from_numpy(ei[1]), torch.from_numpy(ei[0]))
+            by_source[t] = (torch.from_numpy(src), torch.from_numpy(dst), torch.from_numpy(w)[:, None])
+        plan = {
+            "edges": edges,
+            "by_source": by_source,
+            "sizes": [n[t] for t in dst_types],
+            "n_all": acc,
+            "per_type": per_type,
+        }
+        gb.derived[key] = plan
+        return plan
+
+    # ------------------------------------------------------------------ forward
+    def forward(self, gb: GraphBatch, x: dict[str, Tensor]) -> dict[str, Tensor]:
+        """x ``{type: (N_t, F_t)}`` → final states ``{type: (N_t, d)}`` of the ``outputs`` types."""
+        h = {t: self.input[t](x[t]) for t in self.node_types}
+        for step in range(self.steps):
+            dst_types = self.updated[step]
+            m = self._aggregate(h, dst_types, self._plan(gb, dst_types))
+            if self.update_kind == "gru":
+                new = {t: self.update[t](m[t], h[t]) for t in dst_types}
+            else:
+                new = {t: self.update[t](torch.cat([m[t], h[t]], dim=-1)) for t in dst_types}
+            h = new  # types not updated at this step are never read again
+        return h
+
+    def _message_block(self, h: dict[str, Tensor], t: str) -> Tensor:
+        """Messages of every outgoing edge type of source type ``t``, one row per (node, edge type):
+        ``(N_t · |out_edges(t)|, d)``."""
+        if self.fused:
+            return self.message[t](h[t]).reshape(-1, self.d)
+        msgs = [self.message[_key(et)](h[t]) for et in self.out_edges[t]]
+        return torch.stack(msgs, dim=1).reshape(-1, self.d)
+
+    def _aggregate(self, h: dict[str, Tensor], dst_types: tuple[str, ...], plan: dict) -> dict[str, Tensor]:
+        """Incoming messages per node of ``dst_types``, summed over edge types: ``{type: (N_t, d)}``."""
+        if not plan["edges"]:
+            return {t: torch.zeros_like(h[t]) for t in dst_types}
+        if self.message_kind == "attention":
+            out = {t: torch.zeros_like(h[t]) for t in dst_types}
+            for et in plan["edges"]:
+                s, _, d = et
+                _, dst, src = plan["per_type"][et]
+                out[d] = out[d] + self.message[_key(et)](h[s], h[d], src, dst)
+            return out
+        blocks = {t: self._message_block(h, t) for t in plan["by_source"]}
+        if self.aggregation == "max":
+            out = {t: torch.zeros_like(h[t]) for t in dst_types}
+            for et in plan["edges"]:
+                d = et[2]
+                rows, dst, _ = plan["per_type"][et]
+                if dst.numel() == 0:
+                    continue
+                red = torch.zeros_like(h[d]).scatter_reduce(
+                    0, dst[:, None].expand(-1, self.d), blocks[et[0]][rows], "amax", include_self=False
+                )
+                out[d] = out[d] + red
+            return out
+        ref = next(iter(blocks.values()))
+        total = torch.zeros(plan["n_all"], self.d, dtype=ref.dtype, device=ref.device)
+        for t, (src, dst, w) in plan["by_source"].items():
+            total.index_add_(0, dst, blocks[t].index_select(0, src) * w)
+        return dict(zip(dst_types, total.split(plan["sizes"])))
+
+
+class ValueReadout(nn.Module):
+    """State value from final node states: the root's state, or the per-graph mean of each node
+    type's states concatenated. ``forward(gb, h) → (G,)``."""
+
+    def __init__(self, cfg: ModelConfig, node_types: Sequence[str]) -> None:
+        super().__init__()
+        self.readout = cfg.value_readout
+        self.node_types = tuple(node_types)
+        width = cfg.hidden * (len(self.node_types) if self.readout == "pool" else 1)
+        self.head = mlp(width, cfg.value_layers, 1, out_gain=VALUE_GAIN)
+
+    def forward(self, gb: GraphBatch, h: dict[str, Tensor]) -> Tensor:
+        if self.readout == "root":
+            return self.head(h["root"]).squeeze(-1)  # one root per graph, in graph order
+        pooled = []
+        for t in self.node_types:
+            key = ("pool_inv", t)
+            inv = gb.derived.get(key)
+            if inv is None:
+                counts = (gb.ptr[t][1:] - gb.ptr[t][:-1]).to(torch.float32)
+                inv = gb.derived[key] = (1.0 / counts.clamp(min=1.0))[:, None]
+            s = torch.zeros(gb.num_graphs, h[t].shape[1], dtype=h[t].dtype).index_add_(0, gb.batch[t], h[t])
+            pooled.append(s * inv)
+        return self.head(torch.cat(pooled, dim=-1)).squeeze(-1)
+
+
+class NerveNet(Policy):
+    """NerveNet policy (and value) over any bodies of the same node-type kind. See the module docstring."""
+
+    supports_unseen_bodies = True
+    graph = "tree"
+
+    def __init__(self, cfg: ModelConfig, morphologies: Sequence[Morphology]) -> None:
+        super().__init__(morphologies)
+        for name, allowed in [
+            ("message", MESSAGES), ("aggregation", AGGREGATIONS), ("update", UPDATES), ("output", OUTPUTS),
+            ("log_std", LOG_STDS), ("value", VALUES), ("value_readout", READOUTS),
+        ]:  # fmt: skip
+            _check(name, getattr(cfg, name), allowed)
+        if not self.morphologies:
+            raise ValueError("NerveNet needs at least one training body")
+        self.cfg = cfg
+        self._graph_morphs: dict[Morphology, Morphology] = {}
+        node_types = self._graph_morphology(self.morphologies[0]).node_types
+        edge_types = self._edge_types(node_types)
+        steps = 1 if self.graph == "star" else cfg.propagation_steps
+        self.cache = GraphBatchCache(self.graph)
+
+        readout_types = tuple(node_types) if cfg.value_readout == "pool" else ("root",)
+        policy_outputs = ("joint",) + (readout_types if cfg.value == "shared" else ())
+        self.policy_net = GraphNetwork(cfg, node_types, edge_types, steps, policy_outputs)
+        # Joint stems seen in training, in a fixed order: the per-stem output heads and log stds.
+        self.stems: tuple[str, ...] = tuple(sorted({s for m in self.morphologies for s in m.joint_stems}))
+        self._stem_id = {s: i for i, s in enumerate(self.stems)}
+        if cfg.output == "shared":
+            self.action_head = mlp(cfg.hidden, cfg.output_layers, 1, out_gain=POLICY_GAIN)
+        else:
+            self.action_head = nn.ModuleDict(
+                {s: mlp(cfg.hidden, cfg.output_layers, 1, out_gain=POLICY_GAIN) for s in self.stems}
+            )
+        n_log_std = 1 if cfg.log_std == "shared" else len(self.stems)
+        self.log_std = nn.Parameter(torch.full((n_log_std,), float(cfg.init_log_std)))
+
+        if cfg.value == "mlp":
+            self.value_mlps = nn.ModuleList(
+                [mlp(m.obs_dim, cfg.value_layers, 1, out_gain=VALUE_GAIN) for m in self.morphologies]
+            )
+        else:
+            self.value_net = (
+                GraphNetwork(cfg, node_types, edge_types, steps, readout_types) if cfg.value == "gnn" else None
+            )
+            self.value_readout = ValueReadout(cfg, node_types)
+
+    def _edge_types(self, node_types: Sequence[str]) -> tuple[EdgeType, ...]:
+        return self._graph_morphology(self.morphologies[0]).edge_types
+
+    # ------------------------------------------------------------------ bodies
+    def _graph_morphology(self, m: Morphology) -> Morphology:
+        """``m`` itself, or the same body re-read with the configured ``body_nodes`` (same obs layout)."""
+        if m.body_nodes == self.cfg.body_nodes:
+            return m
+        g = self._graph_morphs.get(m)
+        if g is None:
+            if not Path(m.source).is_file():
+                raise ValueError(
+                    f"body {m.name!r} was built with body_nodes={m.body_nodes} but the model wants "
+                    f"body_nodes={self.cfg.body_nodes}, and its source {m.source!r} is not a file to re-read"
+                )
+            g = Morphology.from_xml(m.source, body_nodes=self.cfg.body_nodes, name=m.name)
+            self._graph_morphs[m] = g
+        return g
+
+    def _stem_ids(self, m: Morphology) -> np.ndarray:
+        """Per-stem head/log-std index of each joint row of ``m``; a clear error for an unseen stem."""
+        missing = sorted(set(m.joint_stems) - set(self._stem_id))
+        if missing:
+            raise ValueError(
+                f"body {m.name!r} has joint stems {missing} that this model's per-stem output/log std was not built "
+                f"for (known stems: {list(self.stems)}); use output='shared' and log_std='shared' to drive it"
+            )
+        return np.asarray([self._stem_id[s] for s in m.joint_stems], dtype=np.int64)
+
+    def _body_log_std(self, m: Morphology) -> Tensor:
+        """``(A,)`` log std of each actuator of ``m``."""
+        if self.cfg.log_std == "shared":
+            return self.log_std.expand(m.act_dim)
+        return self.log_std[torch.from_numpy(self._stem_ids(m)[m.action_to_joint])]
+
+    def _actions(self, gb: GraphBatch, h_joint: Tensor) -> Tensor:
+        """Joint states ``(N_joint, d)`` → action means ``(N_joint,)``."""
+        if self.cfg.output == "shared":
+            return self.action_head(h_joint).squeeze(-1)
+        plan = gb.derived.get("stem_rows")
+        if plan is None:
+            ids = np.concatenate([np.tile(self._stem_ids(g.morphology), k) for g, k in zip(gb.bodies, gb.counts)])
+            order = np.argsort(ids, kind="stable")
+            present = np.unique(ids)
+            rows = {int(s): torch.from_numpy(np.flatnonzero(ids == s)) for s in present}
+            plan = gb.derived["stem_rows"] = (rows, torch.from_numpy(np.argsort(order)))
+        rows, inverse = plan
+        parts = [self.action_head[self.stems[s]](h_joint.index_select(0, r)).squeeze(-1) for s, r in rows.items()]
+        return torch.cat(parts)[inverse]
+
+    # ------------------------------------------------------------------ forward
+    def forward(self, obs: Sequence[Tensor], bodies: Sequence[Body], with_value: bool = True) -> PolicyOutput:
+        """obs[i] ``(k_i, obs_dim_i)`` of body ``bodies[i]`` → per group mean ``(k_i, A_i)``,
+        log std ``(A_i,)``, value ``(k_i,)`` (``None`` entries for unseen bodies under value='mlp')."""
+        resolved = [self.resolve(b) for b in bodies]
+        gmorphs = [self._graph_morphology(m) for _, m in resolved]
+        gb = self.cache.get([(g, o.shape[0]) for g, o in zip(gmorphs, obs)])
+        return self._forward_graph(gb, gb.node_features(obs), obs, resolved, gmorphs, with_value)
+
+    def forward_heterodata(
+        self, data, obs: Sequence[Tensor], bodies: Sequence[Body], with_value: bool = True
+    ) -> PolicyOutput:
+        """The same forward from a PyG ``Batch.from_data_list`` of the groups' per-sample graphs (group-major
+        order, node features already in ``data``); ``obs`` is still needed by value='mlp'. Uncached: it
+        rebuilds the index plans every call, which is what :meth:`forward` avoids."""
+        from mtnerve.graph import GraphBatch
+
+        resolved = [self.resolve(b) for b in bodies]
+        gmorphs = [self._graph_morphology(m) for _, m in resolved]
+        gb = GraphBatch.from_heterodata(data, [(self.cache.body(g), o.shape[0]) for g, o in zip(gmorphs, obs)])
+        x = {t: data[t].x for t in gb.node_types}
+        return self._forward_graph(gb, x, obs, resolved, gmorphs, with_value)
+
+    def _forward_graph(self, gb, x, obs, resolved, gmorphs, with_value: bool) -> PolicyOutput:
+        h = self.policy_net(gb, x)
+        mean = gb.split_actions(self._actions(gb, h["joint"]))
+        log_std = [self._body_log_std(g) for g in gmorphs]
+        value = self._values(gb, x, h, obs, resolved) if with_value else None
+        return PolicyOutput(mean=mean, log_std=log_std, value=value)
+
+    def _values(self, gb, x, h, obs, resolved) -> list[Tensor | None]:
+        if self.cfg.value == "mlp":
+            return [None if task is None else self.value_mlps[task](o).squeeze(-1) for o, (task, _) in zip(obs, resolved)]
+        hv = h if self.value_net is None else self.value_net(gb, x)
+        return gb.split_graphs(self.value_readout(gb, hv))
+
+
+class TreeNet(NerveNet):
+    """The paper's TreeNet: the NerveNet network on a star graph (root ↔ every joint), one step."""
+
+    graph = "star"
+
+    def _edge_types(self, node_types: Sequence[str]) -> tuple[EdgeType, ...]:
+        return star_edge_types(node_types)

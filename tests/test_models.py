@@ -1,0 +1,308 @@
+"""Every model kind behind the Policy interface: batched = per-sample, registered parameters,
+zero-shot bodies, relabeling invariance, and the Gaussian helpers."""
+
+from __future__ import annotations
+
+import copy
+import xml.etree.ElementTree as ET
+from pathlib import Path
+
+import gymnasium
+import mujoco
+import numpy as np
+import pytest
+import torch
+
+from mtnerve.models import ModelConfig, build_model, gaussian_entropy, gaussian_log_prob
+from mtnerve.morphology import Morphology
+
+ASSETS = Path(gymnasium.__file__).parent / "envs/mujoco/assets"
+
+
+@pytest.fixture(autouse=True, scope="module")
+def one_thread():
+    """Tiny ops with several intra-op threads stall badly when the cores are busy; restore after."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+TOL = 1e-5
+
+VARIANTS = {
+    "mlp": ModelConfig(kind="mlp"),
+    "mlp_sharing": ModelConfig(kind="mlp_sharing"),
+    "mlp_aggregation": ModelConfig(kind="mlp_aggregation"),
+    "nervenet": ModelConfig(),
+    "treenet": ModelConfig(kind="treenet"),
+    "attention": ModelConfig(message="attention"),
+    "max_agg": ModelConfig(aggregation="max"),
+    "sum_agg_mlp_update": ModelConfig(aggregation="sum", update="mlp", message_layers=[16]),
+    "per_stem": ModelConfig(output="per_stem", log_std="per_stem", input_layers=[16]),
+    "value_gnn": ModelConfig(value="gnn"),
+    "value_shared": ModelConfig(value="shared"),
+    "value_pool": ModelConfig(value="gnn", value_readout="pool"),
+    "body_nodes": ModelConfig(body_nodes=True, value="shared", value_readout="pool"),
+    "treenet_body_nodes": ModelConfig(kind="treenet", body_nodes=True),
+}
+GNN_VARIANTS = [k for k, c in VARIANTS.items() if c.kind in ("nervenet", "treenet")]
+MLP_KINDS = ["mlp", "mlp_sharing", "mlp_aggregation"]
+
+
+def small(cfg: ModelConfig) -> ModelConfig:
+    """The same variant with smaller widths, to keep the suite fast."""
+    cfg = copy.deepcopy(cfg)
+    cfg.hidden = 24
+    cfg.propagation_steps = min(cfg.propagation_steps, 3)
+    cfg.output_layers = [16]
+    cfg.value_layers = [16]
+    cfg.mlp_layers = [32, 32]
+    return cfg
+
+
+@pytest.fixture(scope="module")
+def train_bodies() -> list[Morphology]:
+    return [Morphology.from_xml(ASSETS / f"{n}.xml") for n in ("hopper", "walker2d_v5", "half_cheetah")]
+
+
+def make(name: str, bodies, seed: int = 0):
+    torch.manual_seed(seed)
+    cfg = small(VARIANTS[name])
+    if cfg.body_nodes:
+        bodies = [Morphology.from_xml(m.source, body_nodes=True) for m in bodies]
+    return build_model(cfg, bodies), bodies
+
+
+def random_obs(bodies, counts, seed=1):
+    g = torch.Generator().manual_seed(seed)
+    return [torch.randn(k, m.obs_dim, generator=g) for m, k in zip(bodies, counts)]
+
+
+# ---------------------------------------------------------------------- batched = one at a time
+@pytest.mark.parametrize("name", list(VARIANTS))
+def test_batched_forward_over_mixed_bodies_equals_per_sample_forward(name, train_bodies):
+    model, bodies = make(name, train_bodies)
+    counts = [2, 1, 3]
+    obs = random_obs(bodies, counts)
+    tasks = [0, 1, 2]
+    actions = [torch.randn(k, m.act_dim) for m, k in zip(bodies, counts)]
+    with torch.no_grad():
+        out = model(obs, tasks)
+        for i, (m, k) in enumerate(zip(bodies, counts)):
+            assert out.mean[i].shape == (k, m.act_dim)
+            assert out.log_std[i].shape == (m.act_dim,)
+            assert out.value[i].shape == (k,)
+            batched_lp = gaussian_log_prob(out.mean[i], out.log_std[i], actions[i])
+            for j in range(k):
+                one = model([obs[i][j : j + 1]], [tasks[i]])
+                torch.testing.assert_close(out.mean[i][j], one.mean[0][0], rtol=0, atol=TOL)
+                torch.testing.assert_close(out.log_std[i], one.log_std[0], rtol=0, atol=TOL)
+                torch.testing.assert_close(out.value[i][j], one.value[0][0], rtol=0, atol=TOL)
+                lp = gaussian_log_prob(one.mean[0], one.log_std[0], actions[i][j : j + 1])
+                torch.testing.assert_close(batched_lp[j], lp[0], rtol=0, atol=TOL)
+
+
+@pytest.mark.parametrize("name", ["nervenet", "mlp_sharing"])
+def test_group_order_and_repeated_bodies_do_not_change_outputs(name, train_bodies):
+    model, bodies = make(name, train_bodies)
+    obs = random_obs(bodies, [2, 3, 2])
+    with torch.no_grad():
+        a = model(obs, [0, 1, 2])
+        b = model([obs[2], obs[0][:1], obs[1], obs[0][1:]], [2, 0, 1, 0])
+    torch.testing.assert_close(a.mean[0], torch.cat([b.mean[1], b.mean[3]]), rtol=0, atol=TOL)
+    torch.testing.assert_close(a.mean[2], b.mean[0], rtol=0, atol=TOL)
+    torch.testing.assert_close(a.value[1], b.value[2], rtol=0, atol=TOL)
+
+
+# ---------------------------------------------------------------------- Gaussian helpers
+def test_log_prob_and_entropy_equal_torch_normal():
+    g = torch.Generator().manual_seed(0)
+    mean, log_std = torch.randn(7, 5, generator=g), torch.randn(5, generator=g) * 0.5
+    action = torch.randn(7, 5, generator=g)
+    dist = torch.distributions.Normal(mean, log_std.exp().expand_as(mean))
+    torch.testing.assert_close(gaussian_log_prob(mean, log_std, action), dist.log_prob(action).sum(-1))
+    torch.testing.assert_close(gaussian_entropy(log_std), dist.entropy()[0].sum())
+
+
+# ---------------------------------------------------------------------- parameters
+@pytest.mark.parametrize("name", list(VARIANTS))
+def test_every_parameter_gets_a_gradient_and_state_dict_round_trip_restores_outputs(name, train_bodies):
+    model, bodies = make(name, train_bodies, seed=0)
+    obs = random_obs(bodies, [2, 2, 2])
+    out = model(obs, [0, 1, 2])
+    loss = sum(m.sum() for m in out.mean) + sum(s.sum() for s in out.log_std) + sum(v.sum() for v in out.value)
+    loss.backward()
+    missing = [n for n, p in model.named_parameters() if p.grad is None]
+    assert not missing, f"parameters without gradient: {missing}"
+    assert model.state_dict().keys() == dict(model.named_parameters()).keys() | {
+        k for k, _ in model.named_buffers()
+    }
+    assert not _hidden_tensors(model), f"weights outside parameters(): {_hidden_tensors(model)}"
+    fresh, _ = make(name, train_bodies, seed=123)
+    fresh.load_state_dict(model.state_dict())
+    with torch.no_grad():
+        a, b = model(obs, [0, 1, 2]), fresh(obs, [0, 1, 2])
+    for x, y in zip(a.mean + a.log_std + a.value, b.mean + b.log_std + b.value):
+        torch.testing.assert_close(x, y, rtol=0, atol=0)
+
+
+def _hidden_tensors(model: torch.nn.Module) -> list[str]:
+    """Trainable tensors kept as plain attributes, or inside plain lists/dicts, of any submodule."""
+    found = []
+    for mod_name, mod in model.named_modules():
+        for attr, value in vars(mod).items():
+            if attr.startswith("_"):
+                continue
+            items = value.values() if isinstance(value, dict) else value if isinstance(value, (list, tuple)) else [value]
+            if any(isinstance(v, torch.Tensor) and v.requires_grad for v in items):
+                found.append(f"{mod_name}.{attr}")
+    return found
+
+
+def test_output_layer_is_small_at_init(train_bodies):
+    model, bodies = make("nervenet", train_bodies)
+    with torch.no_grad():
+        out = model(random_obs(bodies, [8, 8, 8]), [0, 1, 2])
+    assert max(m.abs().max().item() for m in out.mean) < 0.2  # policy head gain 0.01
+
+
+def _count(module) -> int:
+    return sum(p.numel() for p in module.parameters())
+
+
+@pytest.mark.parametrize("name", ["nervenet", "treenet", "value_gnn", "attention"])
+def test_shared_parts_do_not_grow_with_the_number_of_bodies(name, train_bodies):
+    one, _ = make(name, train_bodies[:1])
+    three, _ = make(name, train_bodies)
+    for part in ("policy_net", "action_head"):
+        assert _count(getattr(one, part)) == _count(getattr(three, part)), part
+    assert one.log_std.numel() == three.log_std.numel() == 1
+    if VARIANTS[name].value == "gnn":
+        assert _count(one) == _count(three)
+
+
+# ---------------------------------------------------------------------- bodies it was not built for
+@pytest.mark.parametrize("name", ["nervenet", "treenet", "value_gnn", "attention"])
+def test_nervenet_drives_a_foreign_body_with_no_new_parameters(name, train_bodies):
+    model, _ = make(name, train_bodies[:2])  # hopper + walker2d
+    cheetah = Morphology.from_xml(ASSETS / "half_cheetah.xml")
+    keys, n_params = list(model.state_dict()), _count(model)
+    obs = random_obs([cheetah], [3])
+    with torch.no_grad():
+        out = model(obs, [cheetah])
+    assert out.mean[0].shape == (3, cheetah.act_dim) and torch.isfinite(out.mean[0]).all()
+    assert out.log_std[0].shape == (cheetah.act_dim,)
+    if VARIANTS[name].value == "mlp":
+        assert out.value[0] is None  # the per-task value MLPs cannot value an unseen body
+    else:
+        assert out.value[0].shape == (3,)
+    assert list(model.state_dict()) == keys and _count(model) == n_params
+
+
+def test_nervenet_drives_a_foreign_body_alongside_training_bodies(train_bodies):
+    model, _ = make("value_shared", train_bodies[:2])
+    ant = Morphology.from_xml(ASSETS / "ant.xml")
+    obs = random_obs([train_bodies[0], ant], [2, 3])
+    with torch.no_grad():
+        mixed = model(obs, [0, ant])
+        alone = model([obs[1]], [ant])
+    torch.testing.assert_close(mixed.mean[1], alone.mean[0], rtol=0, atol=TOL)
+
+
+@pytest.mark.parametrize("name", MLP_KINDS)
+def test_mlp_kinds_refuse_a_foreign_body_clearly(name, train_bodies):
+    model, _ = make(name, train_bodies[:2])
+    cheetah = Morphology.from_xml(ASSETS / "half_cheetah.xml")
+    with pytest.raises(ValueError, match=f"model kind '{name}' cannot drive a body it was not built for"):
+        model(random_obs([cheetah], [1]), [cheetah])
+
+
+def test_per_stem_output_refuses_a_body_with_an_unseen_stem(train_bodies):
+    model, _ = make("per_stem", train_bodies[:1])  # hopper: thigh, leg, foot
+    cheetah = Morphology.from_xml(ASSETS / "half_cheetah.xml")  # thigh, shin, foot
+    with pytest.raises(ValueError, match="shin"):
+        model(random_obs([cheetah], [1]), [cheetah])
+
+
+def test_unknown_model_kind_is_a_clear_error(train_bodies):
+    with pytest.raises(ValueError, match="kind"):
+        build_model(ModelConfig(kind="transformer"), train_bodies)
+
+
+# ---------------------------------------------------------------------- relabeling invariance
+def _swapped_walker(tmp_path: Path) -> Path:
+    """walker2d with its two legs swapped in XML order and its actuators listed in reverse
+    (so both the joint node order and the actuator order change)."""
+    tree = ET.parse(ASSETS / "walker2d_v5.xml")
+    root = tree.getroot()
+    torso = root.find("./worldbody/body[@name='torso']")
+    legs = [b for b in torso.findall("body")]
+    assert len(legs) == 2
+    for b in legs:
+        torso.remove(b)
+    for b in reversed(legs):
+        torso.append(b)
+    act = root.find("actuator")
+    motors = list(act)
+    for m in motors:
+        act.remove(m)
+    for m in reversed(motors):
+        act.append(m)
+    path = tmp_path / "walker2d_swapped.xml"
+    tree.write(path)
+    return path
+
+
+def _obs_of_state(morph: Morphology, model: mujoco.MjModel, state: dict[str, tuple[np.ndarray, np.ndarray]]):
+    data = mujoco.MjData(model)
+    for name, (q, v) in state.items():
+        data.joint(name).qpos[:] = q
+        data.joint(name).qvel[:] = v
+    return torch.as_tensor(np.concatenate([data.qpos, data.qvel])[morph.obs_state_index], dtype=torch.float32)
+
+
+def _by_actuated_joint(model: mujoco.MjModel, action: torch.Tensor) -> dict[str, float]:
+    """Actions keyed by the joint each actuator drives (gymnasium's actuators have no names)."""
+    return {model.joint(int(model.actuator_trnid[i, 0])).name: action[i].item() for i in range(model.nu)}
+
+
+@pytest.mark.parametrize("name", ["nervenet", "attention", "max_agg", "body_nodes"])
+def test_relabeling_the_nodes_of_a_body_leaves_its_actions_unchanged(name, train_bodies, tmp_path):
+    original_path = ASSETS / "walker2d_v5.xml"
+    swapped_path = _swapped_walker(tmp_path)
+    body_nodes = VARIANTS[name].body_nodes
+    orig = Morphology.from_xml(original_path, body_nodes=body_nodes)
+    swap = Morphology.from_xml(swapped_path, body_nodes=body_nodes)
+    assert orig.joint_stems != swap.joint_stems or orig.action_to_joint.tolist() != swap.action_to_joint.tolist()
+    model, _ = make(name, [orig])
+    m_orig = mujoco.MjModel.from_xml_path(str(original_path))
+    m_swap = mujoco.MjModel.from_xml_path(str(swapped_path))
+    rng = np.random.default_rng(0)
+    data = mujoco.MjData(m_orig)
+    for _ in range(3):
+        state = {}
+        for j in range(m_orig.njnt):
+            jnt = data.joint(j)
+            state[jnt.name] = (rng.normal(size=jnt.qpos.shape), rng.normal(size=jnt.qvel.shape))
+        with torch.no_grad():
+            a = model([_obs_of_state(orig, m_orig, state)[None]], [0]).mean[0][0]
+            b = model([_obs_of_state(swap, m_swap, state)[None]], [swap]).mean[0][0]
+        by_name_a = _by_actuated_joint(m_orig, a)
+        by_name_b = _by_actuated_joint(m_swap, b)
+        assert by_name_a.keys() == by_name_b.keys() and len(by_name_a) == m_orig.nu
+        for k in by_name_a:
+            assert abs(by_name_a[k] - by_name_b[k]) <= TOL, k
+
+
+@pytest.mark.parametrize("name", ["nervenet", "value_pool", "max_agg"])
+def test_forward_on_a_pyg_batch_equals_the_cached_forward(name, train_bodies):
+    from torch_geometric.data import Batch
+
+    model, bodies = make(name, train_bodies)
+    counts = [2, 1, 3]
+    obs = random_obs(bodies, counts)
+    data = Batch.from_data_list([m.to_heterodata(o[j]) for m, o, k in zip(bodies, obs, counts) for j in range(k)])
+    with torch.no_grad():
+        a = model(obs, [0, 1, 2])
+        b = model.forward_heterodata(data, obs, [0, 1, 2])
+    for x, y in zip(a.mean + a.value, b.mean + b.value):
+        torch.testing.assert_close(x, y, rtol=0, atol=TOL)
