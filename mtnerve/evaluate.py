@@ -1,0 +1,287 @@
+"""Evaluation: run episodes of a loaded policy on a walker id or any MJCF body, with fixed seeds.
+
+:func:`evaluate` runs ``episodes`` episodes one after another, episode ``i`` from
+``env.reset(seed=seed + i)``, with deterministic (mean) actions unless asked otherwise, and returns
+every episode's return, length and distance travelled. Episodes run one at a time, not batched, so
+that each one is exactly the episode a user reproduces by hand with ``policy.act`` on one
+observation (a batched forward can differ in the last float bits, which chaotic contacts amplify).
+
+:func:`add_eval_arguments` and :func:`run_eval` are the ``mtnerve eval`` command; ``python -m
+mtnerve.evaluate`` runs the same command on its own.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import torch
+
+from mtnerve.inference import LoadedPolicy, UnsupportedBodyError, load_policy
+
+__all__ = ["EvalError", "EvalResult", "add_eval_arguments", "evaluate", "make_eval_env", "run_eval"]
+
+
+class EvalError(ValueError):
+    """An evaluation that cannot run: unknown env id, an env without a body description, bad arguments."""
+
+
+@dataclass
+class EvalResult:
+    """Per-episode outcomes of one evaluation (episode ``i`` was reset with seed ``seeds[i]``)."""
+
+    env: str
+    returns: list[float]
+    lengths: list[int]
+    distances: list[float]
+    seeds: list[int]
+    mass_scale: float = 1.0
+    strength_scale: float = 1.0
+    deterministic: bool = True
+    checkpoint: str = ""
+    model: str = ""
+    extra: dict = field(default_factory=dict)
+
+    @property
+    def mean_return(self) -> float:
+        return float(np.mean(self.returns))
+
+    @property
+    def std_return(self) -> float:
+        return float(np.std(self.returns))
+
+    @property
+    def mean_length(self) -> float:
+        return float(np.mean(self.lengths))
+
+    @property
+    def std_length(self) -> float:
+        return float(np.std(self.lengths))
+
+    @property
+    def mean_distance(self) -> float:
+        return float(np.mean(self.distances))
+
+    @property
+    def std_distance(self) -> float:
+        return float(np.std(self.distances))
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d.update(mean_return=self.mean_return, std_return=self.std_return, mean_length=self.mean_length,
+                 mean_distance=self.mean_distance)  # fmt: skip
+        return d
+
+    def summary(self) -> str:
+        n = len(self.returns)
+        mode = "deterministic" if self.deterministic else "stochastic"
+        return "\n".join([
+            f"env: {self.env} (mass x{self.mass_scale:g}, strength x{self.strength_scale:g}); "
+            f"{n} episodes, seeds {self.seeds[0]}..{self.seeds[-1]}, {mode} actions",
+            f"return:   {self.mean_return:10.2f} ± {self.std_return:.2f}",
+            f"length:   {self.mean_length:10.1f} ± {self.std_length:.1f} steps",
+            f"distance: {self.mean_distance:10.3f} ± {self.std_distance:.3f} m",
+        ])  # fmt: skip
+
+
+def make_eval_env(
+    policy: LoadedPolicy,
+    env_id: str | None = None,
+    xml_file: str | Path | None = None,
+    *,
+    mass_scale: float = 1.0,
+    strength_scale: float = 1.0,
+    **kwargs,
+) -> gym.Env:
+    """The environment to evaluate ``policy`` on: a registered id, or ``mtnerve/Walker-v0`` on an MJCF file.
+
+    The run's ``env.env_kwargs`` (e.g. a control cost) apply as in training, except the scales, which
+    are this call's. Raises :class:`EvalError` for an unknown id or an env that is not an mtnerve walker
+    env, :class:`~mtnerve.morphology.MorphologyError` for an MJCF body mtnerve cannot read, and
+    :class:`UnsupportedBodyError` for a body the model cannot drive.
+    """
+    from mtnerve.envs import GENERIC_ENV_ID
+
+    if (env_id is None) == (xml_file is None):
+        raise EvalError("give exactly one of an env id or an MJCF file")
+    opts = {k: v for k, v in policy.config.env.env_kwargs.items() if k not in ("mass_scale", "strength_scale")}
+    opts.update(mass_scale=mass_scale, strength_scale=strength_scale, body_nodes=policy.config.model.body_nodes)
+    opts.update(kwargs)
+    if xml_file is not None:
+        if not Path(xml_file).is_file():
+            raise EvalError(f"{xml_file}: no such MJCF file")
+        env_id, opts["xml_file"] = GENERIC_ENV_ID, str(xml_file)
+    elif env_id == GENERIC_ENV_ID:
+        raise EvalError(f"{GENERIC_ENV_ID} needs a body: give the MJCF file with --xml PATH")
+    if env_id not in gym.registry:
+        known = sorted(k for k in gym.registry if k.startswith("mtnerve/"))
+        raise EvalError(f"unknown env id {env_id!r}; mtnerve's ids are {known} (any MJCF body: --xml PATH)")
+    if not gym.registry[env_id].entry_point.startswith("mtnerve."):  # type: ignore[union-attr]
+        raise EvalError(
+            f"{env_id!r} is not an mtnerve walker env (its observations carry no body graph); "
+            "evaluate its MJCF file with --xml PATH instead"
+        )
+    env = gym.make(env_id, disable_env_checker=True, **opts)
+    try:
+        policy.check(env.unwrapped.morphology)
+    except UnsupportedBodyError:
+        env.close()
+        raise
+    return env
+
+
+def run_episode(
+    policy: LoadedPolicy,
+    env: gym.Env,
+    seed: int,
+    *,
+    deterministic: bool = True,
+    max_steps: int | None = None,
+    generator: torch.Generator | None = None,
+    on_frame=None,
+) -> tuple[float, int, float]:
+    """One episode from ``env.reset(seed=seed)``: ``(return, length, distance)``.
+
+    Ends at termination, the env's time limit, or ``max_steps``. ``on_frame(env)`` is called after the
+    reset and after every step (for rendering).
+    """
+    morph = env.unwrapped.morphology
+    low, high = env.action_space.low, env.action_space.high
+    obs, info = env.reset(seed=seed)
+    if on_frame is not None:
+        on_frame(env)
+    total, steps, distance = 0.0, 0, float(info.get("distance", 0.0))
+    while max_steps is None or steps < max_steps:
+        action = policy.act(obs, morph, deterministic, low=low, high=high, generator=generator)
+        obs, reward, terminated, truncated, info = env.step(action)
+        total += float(reward)
+        steps += 1
+        distance = float(info.get("distance", distance))
+        if on_frame is not None:
+            on_frame(env)
+        if terminated or truncated:
+            break
+    return total, steps, distance
+
+
+def evaluate(
+    policy: LoadedPolicy | str | Path,
+    env_id: str | None = None,
+    xml_file: str | Path | None = None,
+    *,
+    episodes: int = 5,
+    seed: int = 0,
+    mass_scale: float = 1.0,
+    strength_scale: float = 1.0,
+    deterministic: bool = True,
+    max_steps: int | None = None,
+) -> EvalResult:
+    """Run ``episodes`` episodes of ``policy`` (a LoadedPolicy or a checkpoint path) on ``env_id`` or ``xml_file``.
+
+    Episode ``i`` starts from ``reset(seed=seed + i)``; stochastic actions draw from a torch generator
+    seeded with ``seed``, so a stochastic evaluation is reproducible too.
+    """
+    if episodes < 1:
+        raise EvalError(f"episodes must be at least 1, got {episodes}")
+    if not isinstance(policy, LoadedPolicy):
+        policy = load_policy(policy)
+    env = make_eval_env(policy, env_id, xml_file, mass_scale=mass_scale, strength_scale=strength_scale)
+    gen = None if deterministic else torch.Generator().manual_seed(seed)
+    returns, lengths, distances = [], [], []
+    try:
+        for i in range(episodes):
+            r, n, d = run_episode(policy, env, seed + i, deterministic=deterministic, max_steps=max_steps, generator=gen)
+            returns.append(r), lengths.append(n), distances.append(d)
+    finally:
+        env.close()
+    return EvalResult(
+        env=str(env_id if env_id is not None else xml_file),
+        returns=returns,
+        lengths=lengths,
+        distances=distances,
+        seeds=[seed + i for i in range(episodes)],
+        mass_scale=mass_scale,
+        strength_scale=strength_scale,
+        deterministic=deterministic,
+        checkpoint=policy.path,
+        model=policy.model_kind,
+    )
+
+
+# ---------------------------------------------------------------------- the `mtnerve eval` command
+def _positive(text: str) -> float:
+    value = float(text)
+    if not value > 0:
+        raise argparse.ArgumentTypeError(f"must be positive, got {text}")
+    return value
+
+
+def _count(text: str) -> int:
+    value = int(text)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be at least 1, got {text}")
+    return value
+
+
+def add_eval_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
+    """The arguments of ``mtnerve eval`` (see :func:`run_eval`)."""
+    parser.add_argument("--checkpoint", required=True, type=Path, help="checkpoint file, or a run dir (its newest)")
+    target = parser.add_mutually_exclusive_group(required=True)
+    target.add_argument("--env", metavar="ID", help="gymnasium id, e.g. mtnerve/Walker-Hopper-v0")
+    target.add_argument("--xml", type=Path, metavar="PATH", help="any MJCF body (zero-shot for graph models)")
+    parser.add_argument("--episodes", type=_count, default=5, help="episodes to run (default 5)")
+    parser.add_argument("--seed", type=int, default=0, help="episode i resets with seed S+i (default 0)")
+    parser.add_argument("--mass-scale", type=_positive, default=1.0, help="multiply every body's mass and inertia")
+    parser.add_argument("--strength-scale", type=_positive, default=1.0, help="multiply every actuator's gear")
+    parser.add_argument("--stochastic", action="store_true", help="sample actions instead of the Gaussian mean")
+    parser.add_argument("--max-steps", type=_count, help="cut episodes after this many steps (default: env limit)")
+    parser.add_argument("--json", action="store_true", help="print the per-episode results as one JSON object")
+    return parser
+
+
+def run_eval(args: argparse.Namespace) -> int:
+    """``mtnerve eval``: print mean ± std return, length and distance. 0 on success, 2 (message on
+    stderr, no traceback) for a checkpoint, env or body that cannot be used."""
+    from mtnerve.checkpoint import CheckpointError
+    from mtnerve.morphology import MorphologyError
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # tiny networks, one observation per forward: more threads only contend
+    try:
+        policy = load_policy(args.checkpoint)
+        result = evaluate(
+            policy,
+            env_id=args.env,
+            xml_file=args.xml,
+            episodes=args.episodes,
+            seed=args.seed,
+            mass_scale=args.mass_scale,
+            strength_scale=args.strength_scale,
+            deterministic=not args.stochastic,
+            max_steps=args.max_steps,
+        )
+    except (CheckpointError, EvalError, MorphologyError, UnsupportedBodyError) as exc:
+        print(f"mtnerve eval: error: {exc}", file=sys.stderr)
+        return 2
+    finally:
+        torch.set_num_threads(threads)
+    if args.json:
+        print(json.dumps(result.to_dict()))
+    else:
+        print(f"checkpoint: {policy.path} (model {policy.model_kind}, step {policy.global_step})")
+        print(result.summary())
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="mtnerve eval", description="Evaluate a checkpoint on a walker or any MJCF body.")
+    return run_eval(add_eval_arguments(parser).parse_args(argv))
+
+
+if __name__ == "__main__":
+    sys.exit(main())

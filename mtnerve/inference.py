@@ -1,0 +1,211 @@
+"""Checkpoint → a ready-to-act policy: weights, observation normaliser and config in one object.
+
+:func:`load_policy` reads a checkpoint (a file, or a run directory's newest checkpoint) with the
+code-free loader of :mod:`mtnerve.checkpoint` and returns a :class:`LoadedPolicy`, whose
+:meth:`LoadedPolicy.act` maps raw environment observations of any body to clipped actions. A body is
+matched to a training body by its structure (nodes, layout, dims; not its name or file), so a
+mass-scaled walker or the same MJCF under another path counts as the training body; anything else
+is an unseen body, which only the graph models (NerveNet, TreeNet) can drive.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from mtnerve.checkpoint import load_checkpoint, restore_policy
+from mtnerve.config import Config
+from mtnerve.models.base import Body, Policy
+from mtnerve.morphology import Morphology
+
+__all__ = ["LoadedPolicy", "UnsupportedBodyError", "WeightTransfer", "init_from_checkpoint", "load_policy"]
+
+
+class UnsupportedBodyError(ValueError):
+    """The checkpoint's model cannot drive this body (e.g. an MLP on a body it was not trained on)."""
+
+
+def _structure(m: Morphology) -> tuple:
+    """What makes two Morphologies the same body for a policy: everything but the name and file."""
+    d = m.describe()
+    return (d["root_kind"], tuple(tuple(n.items()) for n in d["nodes"]), d["obs_dim"], d["act_dim"], m.body_nodes)
+
+
+@dataclass(eq=False)
+class LoadedPolicy:
+    """A trained policy with its normaliser, ready for evaluation on any body it supports.
+
+    policy: the :class:`~mtnerve.models.base.Policy` in eval mode.
+    obs_normalizer: the :class:`~mtnerve.ppo.normalizer.ObsNormalizer`, or None if the run did not normalise.
+    config: the run's resolved :class:`~mtnerve.config.Config`.
+    path: the checkpoint file read; global_step: its training step.
+    """
+
+    policy: Policy
+    obs_normalizer: Any
+    config: Config
+    path: str = ""
+    global_step: int = 0
+    _bodies: dict[Morphology, Body] = field(default_factory=dict, repr=False)
+
+    @property
+    def morphologies(self) -> list[Morphology]:
+        """The training bodies, task ``i`` = ``morphologies[i]``."""
+        return self.policy.morphologies
+
+    @property
+    def model_kind(self) -> str:
+        return self.config.model.kind
+
+    @property
+    def supports_unseen_bodies(self) -> bool:
+        return bool(self.policy.supports_unseen_bodies)
+
+    # ------------------------------------------------------------------ bodies
+    def task_of(self, morphology: Morphology) -> int | None:
+        """The training task whose body has the same structure as ``morphology`` (same name preferred), else None."""
+        m = morphology
+        if m.body_nodes != self.config.model.body_nodes and Path(m.source).is_file():
+            m = Morphology.from_xml(m.source, body_nodes=self.config.model.body_nodes, name=m.name)
+        key = _structure(m)
+        hits = [i for i, t in enumerate(self.morphologies) if _structure(t) == key]
+        if not hits:
+            return None
+        named = [i for i in hits if self.morphologies[i].name == morphology.name]
+        return (named or hits)[0]
+
+    def _body(self, morphology: Morphology) -> Body:
+        """What to hand the model for ``morphology``: its task index, or the Morphology itself (zero-shot).
+        Raises :class:`UnsupportedBodyError` if the model cannot drive it."""
+        body = self._bodies.get(morphology)
+        if body is not None:
+            return body
+        task = self.task_of(morphology)
+        if task is not None:
+            body = task
+        elif not self.supports_unseen_bodies:
+            trained = ", ".join(f"{m.name} (obs {m.obs_dim}, act {m.act_dim})" for m in self.morphologies)
+            raise UnsupportedBodyError(
+                f"model kind {self.model_kind!r} cannot drive body {morphology.name!r} "
+                f"(obs {morphology.obs_dim}, act {morphology.act_dim}): it matches none of the bodies it was "
+                f"trained on [{trained}]; only graph models (nervenet, treenet) drive unseen bodies"
+            )
+        else:
+            body = morphology
+            try:  # a model can still refuse a body, e.g. per-stem heads for a joint stem never seen
+                with torch.inference_mode():
+                    self.policy([torch.zeros(1, morphology.obs_dim)], [body], with_value=False)
+            except (ValueError, KeyError, RuntimeError, IndexError) as exc:
+                raise UnsupportedBodyError(
+                    f"model kind {self.model_kind!r} cannot drive body {morphology.name!r}: {exc}"
+                ) from None
+        self._bodies[morphology] = body
+        return body
+
+    def supports(self, morphology: Morphology) -> bool:
+        """Whether :meth:`act` can drive ``morphology``."""
+        try:
+            self._body(morphology)
+        except UnsupportedBodyError:
+            return False
+        return True
+
+    def check(self, morphology: Morphology) -> None:
+        """Raise :class:`UnsupportedBodyError`, saying why, if the model cannot drive ``morphology``."""
+        self._body(morphology)
+
+    # ------------------------------------------------------------------ acting
+    def act(
+        self,
+        obs: np.ndarray | Tensor,
+        morphology: Morphology,
+        deterministic: bool = True,
+        *,
+        low: float | np.ndarray = -1.0,
+        high: float | np.ndarray = 1.0,
+        generator: torch.Generator | None = None,
+    ) -> np.ndarray:
+        """Raw observations of ``morphology`` → actions clipped to ``[low, high]``.
+
+        obs: ``(k, obs_dim)`` for ``k`` environments of the body, or one ``(obs_dim,)`` observation.
+        Returns ``(k, act_dim)`` (or ``(act_dim,)``) float32 numpy actions in the body's actuator order:
+        the Gaussian mean when ``deterministic``, else a sample (from ``generator`` if given).
+        """
+        body = self._body(morphology)
+        x = torch.as_tensor(obs, dtype=torch.float32)
+        single = x.ndim == 1
+        if single:
+            x = x.unsqueeze(0)
+        if x.ndim != 2 or x.shape[1] != morphology.obs_dim:
+            raise ValueError(
+                f"observations of {morphology.name!r} must be (k, {morphology.obs_dim}) or ({morphology.obs_dim},), "
+                f"got {tuple(torch.as_tensor(obs).shape)}"
+            )
+        with torch.inference_mode():
+            if self.obs_normalizer is not None:
+                x = self.obs_normalizer.normalize(x, morphology)
+            out = self.policy([x], [body], with_value=False)
+            action = out.mean[0]
+            if not deterministic:
+                noise = torch.randn(action.shape, generator=generator, dtype=action.dtype)
+                action = action + noise * out.log_std[0].exp()
+        a = np.clip(action.numpy(), low, high).astype(np.float32)
+        return a[0] if single else a
+
+
+def load_policy(path: str | Path) -> LoadedPolicy:
+    """Load a checkpoint file, or the newest checkpoint of a run directory, as a :class:`LoadedPolicy`.
+
+    Only plain data is unpickled (``torch.load(weights_only=True)``): a file carrying pickled code is
+    refused with :class:`~mtnerve.checkpoint.CheckpointError` before anything in it runs.
+    """
+    ckpt = load_checkpoint(path)
+    policy, normalizer, cfg = restore_policy(ckpt)
+    return LoadedPolicy(policy, normalizer, cfg, path=str(ckpt["path"]), global_step=int(ckpt.get("global_step", 0)))
+
+
+@dataclass
+class WeightTransfer:
+    """What :func:`init_from_checkpoint` copied: parameter names loaded, and those left at their fresh init."""
+
+    path: str
+    loaded: list[str]
+    skipped: list[str]
+    normalizer: bool
+
+
+def init_from_checkpoint(policy: Policy, path: str | Path, obs_normalizer: Any = None) -> WeightTransfer:
+    """Start ``policy`` (and ``obs_normalizer``) from a checkpoint's weights, for fine-tuning (``--init-from``).
+
+    The models must be of the same kind and sizes (the checkpoint's ``model`` config equal to the one
+    ``policy`` was built from); the bodies may differ. Every parameter whose name and shape match is
+    copied, which for NerveNet is the whole shared graph network and output head; per-task parts of a
+    body the checkpoint has not seen (e.g. NerveNet's per-task value MLPs when tasks differ) keep their
+    fresh init and are listed in ``skipped``. Normaliser statistics are per node type and feature,
+    so they transfer to any body.
+    """
+    from mtnerve.checkpoint import CheckpointError
+
+    ckpt = load_checkpoint(path)
+    cfg = getattr(policy, "cfg", None)
+    if cfg is not None:
+        from dataclasses import asdict
+
+        now, saved = asdict(cfg), ckpt["config"]["model"]
+        diff = sorted(k for k in set(now) | set(saved) if now.get(k) != saved.get(k))
+        if diff:
+            pairs = ", ".join(f"model.{k}: checkpoint {saved.get(k)!r} vs config {now.get(k)!r}" for k in diff)
+            raise CheckpointError(f"{ckpt['path']}: --init-from needs the same model ({pairs})")
+    own = policy.state_dict()
+    take = {k: v for k, v in ckpt["policy"].items() if k in own and own[k].shape == v.shape}
+    policy.load_state_dict(take, strict=False)
+    restored = False
+    if obs_normalizer is not None and ckpt.get("obs_normalizer") is not None:
+        obs_normalizer.load_state_dict(ckpt["obs_normalizer"])
+        restored = True
+    return WeightTransfer(str(ckpt["path"]), sorted(take), sorted(set(own) - set(take)), restored)

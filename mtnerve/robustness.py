@@ -1,0 +1,370 @@
+"""Robustness sweep: returns of checkpoints on walkers with scaled mass and strength, as in NerveNet's Table 3.
+
+For each checkpoint and walker the sweep evaluates the unperturbed body and each mass and strength
+factor (:data:`STUDY_LEVELS`, the original study's five levels per walker turned into factors, plus a
+symmetric grid), with fixed seeds and deterministic actions, and reports each return as a ratio to
+the unperturbed body's return.
+
+How our perturbation differs from the study's: the study changed the *density* of particular parts
+(the whole Hopper and HalfHumanoid, but only the torso of the cheetah-like Horse and Wolf and of the
+Ostrich) and the gear of the actuators; we multiply the mass and inertia of the *whole* body
+(``WalkerEnv(mass_scale=...)``) and every actuator's gear (``strength_scale``) by the factor. The
+factors are the study's levels divided by the original value, so e.g. "Horse torso density 500 → 600"
+becomes "whole Horse mass × 1.2", which is a larger change of total mass than the study made.
+
+Each finished cell (checkpoint, walker, mass factor, strength factor, episodes, seed) is appended
+to ``cells.jsonl`` in the output folder and flushed, so an interrupted sweep rerun with the same
+folder computes only the missing cells. Cells run on ``workers`` processes (one torch thread each).
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import multiprocessing as mp
+import os
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+__all__ = ["DEFAULT_GRID", "STUDY_LEVELS", "SweepResult", "factors_for", "run_sweep"]
+
+# The original study's five levels per walker, as (original value, levels); see shared/facts/walkers.md.
+_STUDY_RAW: dict[str, dict[str, tuple[float, tuple[float, ...]]]] = {
+    "Hopper": {"mass": (1000, (950, 900, 850, 800, 750)), "strength": (200, (250, 300, 350, 400, 450))},
+    "HalfHumanoid": {"mass": (1000, (1100, 1200, 1300, 1400, 1500)), "strength": (100, (150, 200, 250, 300, 350))},
+    "Horse": {"mass": (500, (600, 700, 800, 900, 1000)), "strength": (100, (90, 80, 70, 60, 50))},
+    "Wolf": {"mass": (500, (600, 700, 800, 900, 1000)), "strength": (100, (90, 80, 70, 60, 50))},
+    "Ostrich": {"mass": (300, (350, 400, 450, 500, 550)), "strength": (100, (90, 80, 70, 60, 50))},
+}
+STUDY_LEVELS: dict[str, dict[str, tuple[float, ...]]] = {
+    w: {kind: tuple(round(v / base, 6) for v in levels) for kind, (base, levels) in kinds.items()}
+    for w, kinds in _STUDY_RAW.items()
+}
+DEFAULT_GRID: tuple[float, ...] = (0.5, 0.75, 1.0, 1.25, 1.5)
+KINDS = ("mass", "strength")
+CELLS_FILE = "cells.jsonl"
+
+# Table 3 of the NerveNet paper (perturbed ÷ original, averaged over the five walkers), for the summary.
+PAPER_TABLE3 = {"mlp": {"mass": 0.6037, "strength": 0.2499}, "nervenet": {"mass": 0.8573, "strength": 0.3682}}
+
+
+def factors_for(walker: str, kind: str, grid: Sequence[float] = DEFAULT_GRID, study: bool = True) -> list[float]:
+    """The sorted factors swept for ``walker`` and ``kind`` ("mass"/"strength"), always including 1.0."""
+    fs = set(round(float(f), 6) for f in grid) | {1.0}
+    if study and walker in STUDY_LEVELS:
+        fs |= set(STUDY_LEVELS[walker][kind])
+    return sorted(fs)
+
+
+# ---------------------------------------------------------------------- cells
+@dataclass(frozen=True)
+class Cell:
+    """One evaluation of the sweep: a checkpoint on a walker at (mass, strength) factors."""
+
+    checkpoint: str
+    walker: str
+    mass: float
+    strength: float
+    episodes: int
+    seed: int
+    max_steps: int | None = None
+
+    @property
+    def key(self) -> tuple:
+        return (self.checkpoint, self.walker, round(self.mass, 6), round(self.strength, 6), self.episodes, self.seed,
+                self.max_steps)  # fmt: skip
+
+
+def _cell_key(row: dict) -> tuple:
+    return (row["checkpoint"], row["walker"], round(row["mass"], 6), round(row["strength"], 6), row["episodes"],
+            row["seed"], row.get("max_steps"))  # fmt: skip
+
+
+def read_cells(path: Path) -> dict[tuple, dict]:
+    """Finished cells in ``path`` by key; a line torn by a kill is ignored (that cell reruns)."""
+    done: dict[tuple, dict] = {}
+    if not path.exists():
+        return done
+    for line in path.read_text().splitlines():
+        try:
+            row = json.loads(line)
+            done[_cell_key(row)] = row
+        except (json.JSONDecodeError, KeyError, TypeError):
+            continue
+    return done
+
+
+class _CellsWriter:
+    """Appends one JSON line per finished cell, flushed and fsynced so an interruption loses at most one cell."""
+
+    def __init__(self, path: Path) -> None:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        torn = path.exists() and path.stat().st_size > 0 and not path.read_bytes().endswith(b"\n")
+        self.f = open(path, "a")
+        if torn:  # start on a fresh line after a line cut by a kill
+            self.f.write("\n")
+
+    def write(self, row: dict) -> None:
+        self.f.write(json.dumps(row) + "\n")
+        self.f.flush()
+        os.fsync(self.f.fileno())
+
+    def close(self) -> None:
+        self.f.close()
+
+
+# ---------------------------------------------------------------------- workers
+_POLICIES: dict = {}  # per process: checkpoint path → LoadedPolicy
+
+
+def _init_worker() -> None:
+    import torch
+
+    torch.set_num_threads(1)
+
+
+def _run_cell(cell: Cell) -> dict:
+    """Evaluate one cell (in a worker process, or in this one)."""
+    from mtnerve.envs import env_id
+    from mtnerve.evaluate import evaluate
+    from mtnerve.inference import load_policy
+
+    policy = _POLICIES.get(cell.checkpoint)
+    if policy is None:
+        policy = _POLICIES[cell.checkpoint] = load_policy(cell.checkpoint)
+    r = evaluate(policy, env_id(cell.walker), episodes=cell.episodes, seed=cell.seed, mass_scale=cell.mass,
+                 strength_scale=cell.strength, max_steps=cell.max_steps)  # fmt: skip
+    return {
+        "checkpoint": cell.checkpoint, "model": policy.model_kind, "walker": cell.walker, "mass": cell.mass,
+        "strength": cell.strength, "episodes": cell.episodes, "seed": cell.seed, "max_steps": cell.max_steps,
+        "mean": r.mean_return, "std": r.std_return, "returns": r.returns, "lengths": r.lengths,
+        "distances": r.distances,
+    }  # fmt: skip
+
+
+# ---------------------------------------------------------------------- the sweep
+@dataclass
+class SweepResult:
+    """rows: the results table (one dict per checkpoint, walker, kind, factor); computed: cells run by this call."""
+
+    out: Path
+    rows: list[dict]
+    computed: list[Cell] = field(default_factory=list)
+    skipped: int = 0
+
+
+def _label(checkpoint: str, model: str) -> str:
+    """``model (run name)``, the run name being the folder above ``checkpoints/``."""
+    p = Path(checkpoint)
+    run = p.parent.parent.name if p.parent.name == "checkpoints" else p.stem
+    return f"{model} ({run})"
+
+
+def run_sweep(
+    checkpoints: Sequence[str | Path],
+    out: str | Path,
+    *,
+    walkers: Sequence[str] | None = None,
+    episodes: int = 3,
+    seed: int = 0,
+    grid: Sequence[float] = DEFAULT_GRID,
+    study: bool = True,
+    workers: int = 2,
+    max_steps: int | None = None,
+    progress: bool = True,
+    plots: bool = True,
+) -> SweepResult:
+    """Sweep every checkpoint × walker × factor; write ``cells.jsonl``, ``results.csv``, ``summary.md`` and
+    ``robustness.png`` into ``out``. Cells already in ``out/cells.jsonl`` with the same settings are not rerun.
+
+    ``walkers`` default to the walkers each checkpoint was trained on that have study levels.
+    """
+    from tqdm import tqdm
+
+    from mtnerve.inference import load_policy
+    from mtnerve.walkers import WALKERS
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    # Load every checkpoint here first: bad paths fail before any work, and run dirs resolve to one file.
+    resolved: list[tuple[str, str, list[str]]] = []
+    for c in checkpoints:
+        p = load_policy(c)
+        trained = [m.name for m in p.morphologies if m.name in WALKERS]
+        ws = list(walkers) if walkers else trained
+        unknown = [w for w in ws if w not in WALKERS]
+        if unknown:
+            raise ValueError(f"unknown walkers {unknown}; choose from {list(WALKERS)}")
+        resolved.append((str(Path(p.path).resolve()), p.model_kind, ws))
+
+    cells: list[Cell] = []
+    for ckpt, _, ws in resolved:
+        for w in ws:
+            pairs = {(1.0, 1.0)}
+            pairs |= {(f, 1.0) for f in factors_for(w, "mass", grid, study)}
+            pairs |= {(1.0, f) for f in factors_for(w, "strength", grid, study)}
+            cells += [Cell(ckpt, w, m, s, episodes, seed, max_steps) for m, s in sorted(pairs)]
+
+    path = out / CELLS_FILE
+    done = read_cells(path)
+    todo = [c for c in cells if c.key not in done]
+    result = SweepResult(out, [], skipped=len(cells) - len(todo))
+    writer = _CellsWriter(path)
+    bar = tqdm(total=len(cells), initial=result.skipped, desc="robustness cells", unit="cell", disable=not progress)
+    try:
+        if workers <= 1 or len(todo) <= 1:
+            import torch
+
+            threads = torch.get_num_threads()
+            torch.set_num_threads(1)
+            try:
+                for cell in todo:
+                    row = _run_cell(cell)
+                    writer.write(row), done.update({cell.key: row}), result.computed.append(cell), bar.update(1)
+            finally:
+                torch.set_num_threads(threads)
+        else:
+            # spawn, not fork: a forked child of a process that has run torch can deadlock in its thread pool.
+            with mp.get_context("spawn").Pool(workers, initializer=_init_worker) as pool:
+                for row in pool.imap_unordered(_run_cell, todo):
+                    cell = next(c for c in todo if c.key == _cell_key(row))
+                    writer.write(row), done.update({cell.key: row}), result.computed.append(cell), bar.update(1)
+    finally:
+        bar.close()
+        writer.close()
+
+    result.rows = results_table([done[c.key] for c in cells], grid, study)
+    write_results_csv(result.rows, out / "results.csv")
+    (out / "summary.md").write_text(summary_markdown(result.rows, episodes, seed))
+    if plots:
+        plot_sweep(result.rows, out / "robustness.png")
+    return result
+
+
+# ---------------------------------------------------------------------- tables
+def results_table(cell_rows: Sequence[dict], grid: Sequence[float] = DEFAULT_GRID, study: bool = True) -> list[dict]:
+    """One row per (checkpoint, walker, kind, factor) with the mean, std, and ratio to factor 1.0's mean.
+
+    The ratio is NaN where the unperturbed mean return is not positive (a ratio of it means nothing)."""
+    by = {(r["checkpoint"], r["walker"], round(r["mass"], 6), round(r["strength"], 6)): r for r in cell_rows}
+    rows = []
+    for (ckpt, walker, m, s), r in by.items():
+        if (m, s) != (1.0, 1.0) and m != 1.0 and s != 1.0:
+            continue
+        base = by.get((ckpt, walker, 1.0, 1.0))
+        ratio = r["mean"] / base["mean"] if base is not None and base["mean"] > 0 else math.nan
+        kinds = [("mass", m), ("strength", s)] if (m, s) == (1.0, 1.0) else [("mass", m)] if s == 1.0 else [("strength", s)]
+        for kind, factor in kinds:
+            levels = STUDY_LEVELS.get(walker, {}).get(kind, ())
+            in_study = study and factor in levels
+            in_grid = factor in {round(g, 6) for g in grid} or factor == 1.0
+            rows.append({
+                "checkpoint": ckpt, "model": r["model"], "walker": walker, "kind": kind, "factor": factor,
+                "mean": r["mean"], "std": r["std"], "ratio": ratio,
+                "source": "study+grid" if in_study and in_grid else "study" if in_study else "grid",
+                "episodes": r["episodes"], "label": _label(ckpt, r["model"]),
+            })  # fmt: skip
+    rows.sort(key=lambda x: (x["checkpoint"], x["walker"], x["kind"], x["factor"]))
+    return rows
+
+
+def write_results_csv(rows: Sequence[dict], path: Path) -> None:
+    cols = ["checkpoint", "model", "walker", "kind", "factor", "mean", "std", "ratio", "source", "episodes"]
+    with open(path, "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=cols, extrasaction="ignore")
+        w.writeheader()
+        w.writerows(rows)
+
+
+def study_ratios(rows: Sequence[dict]) -> dict[tuple[str, str], dict[str, float]]:
+    """``{(label, kind): {walker: mean ratio over the study's levels}}`` (the paper's Table 3 form)."""
+    acc: dict[tuple[str, str], dict[str, list[float]]] = {}
+    for r in rows:
+        if "study" in r["source"]:
+            acc.setdefault((r["label"], r["kind"]), {}).setdefault(r["walker"], []).append(r["ratio"])
+    return {k: {w: float(np.mean(v)) for w, v in ws.items()} for k, ws in acc.items()}
+
+
+def summary_markdown(rows: Sequence[dict], episodes: int, seed: int) -> str:
+    """The paper's form: perturbed ÷ original return, averaged over the study's five levels, per walker and on average."""
+    table = study_ratios(rows)
+    walkers = sorted({r["walker"] for r in rows})
+    lines = [
+        "# Robustness sweep",
+        "",
+        f"Perturbed ÷ unperturbed mean return, averaged over the original study's five levels per walker "
+        f"({episodes} deterministic episodes per cell, seeds {seed}..{seed + episodes - 1}). "
+        "We scale the whole body's mass (the study scaled the density of particular parts: the torso of "
+        "Horse, Wolf and Ostrich) and every actuator's gear. `results.csv` has every factor, including the "
+        "symmetric grid; `robustness.png` plots them.",
+        "",
+    ]
+    for kind in KINDS:
+        lines += [f"## {kind}", "", "| model | " + " | ".join(walkers) + " | average |",
+                  "|---" * (len(walkers) + 2) + "|"]  # fmt: skip
+        for (label, k), ws in sorted(table.items()):
+            if k != kind:
+                continue
+            vals = [ws.get(w, math.nan) for w in walkers]
+            avg = float(np.nanmean(vals)) if any(not math.isnan(v) for v in vals) else math.nan
+            lines.append(f"| {label} | " + " | ".join(_pct(v) for v in vals) + f" | {_pct(avg)} |")
+        paper = ", ".join(f"{m} {_pct(v[kind])}" for m, v in PAPER_TABLE3.items())
+        lines += ["", f"NerveNet paper, Table 3 ({kind}, average over five walkers): {paper}.", ""]
+    lines += ["Levels (factor of the original value):", ""]
+    for w in walkers:
+        lv = STUDY_LEVELS.get(w)
+        if lv:
+            lines.append(f"- {w}: mass {', '.join(f'{f:g}' for f in lv['mass'])}; strength {', '.join(f'{f:g}' for f in lv['strength'])}")
+    lines.append("")
+    nan = sorted({(r["label"], r["walker"]) for r in rows if math.isnan(r["ratio"])})
+    if nan:
+        lines += ["Ratios left empty (unperturbed return not positive): " + ", ".join(f"{a} on {b}" for a, b in nan), ""]
+    return "\n".join(lines)
+
+
+def _pct(v: float) -> str:
+    return "–" if v is None or math.isnan(v) else f"{100 * v:.1f}%"
+
+
+# ---------------------------------------------------------------------- plot
+def plot_sweep(rows: Sequence[dict], path: Path) -> None:
+    """Ratio against factor: a row per kind (mass, strength), a panel per walker, a line per checkpoint.
+    Filled markers are the study's levels, open ones the symmetric grid."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    walkers = sorted({r["walker"] for r in rows})
+    labels = sorted({r["label"] for r in rows})
+    fig, axes = plt.subplots(len(KINDS), len(walkers), figsize=(3.2 * len(walkers), 5.6), squeeze=False, sharey=True)
+    colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    for i, kind in enumerate(KINDS):
+        for j, w in enumerate(walkers):
+            ax = axes[i][j]
+            ax.axhline(1.0, color="0.7", lw=0.8)
+            ax.axvline(1.0, color="0.85", lw=0.8)
+            for n, label in enumerate(labels):
+                pts = sorted((r["factor"], r["ratio"], r["source"]) for r in rows
+                             if r["label"] == label and r["walker"] == w and r["kind"] == kind)  # fmt: skip
+                if not pts:
+                    continue
+                c = colors[n % len(colors)]
+                ax.plot([p[0] for p in pts], [p[1] for p in pts], "-", color=c, lw=1.2, label=label if (i, j) == (0, 0) else None)
+                st = [p for p in pts if "study" in p[2]]
+                gr = [p for p in pts if "study" not in p[2]]
+                ax.plot([p[0] for p in st], [p[1] for p in st], "o", color=c, ms=5)
+                ax.plot([p[0] for p in gr], [p[1] for p in gr], "o", mfc="white", color=c, ms=5)
+            ax.set_title(f"{w}: {kind}", fontsize=10)
+            ax.set_xlabel(f"{kind} factor")
+            if j == 0:
+                ax.set_ylabel("return ÷ unperturbed")
+            ax.grid(alpha=0.3)
+    fig.legend(loc="upper center", ncol=max(1, len(labels)), fontsize=9, frameon=False)
+    fig.tight_layout(rect=(0, 0, 1, 0.94))
+    fig.savefig(path, dpi=110)
+    plt.close(fig)

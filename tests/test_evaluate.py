@@ -1,0 +1,197 @@
+"""`mtnerve eval`: reproducible episodes on walkers and foreign MJCF bodies, and clear errors."""
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import gymnasium
+import gymnasium as gym
+import pytest
+import torch
+
+import mtnerve  # noqa: F401
+from mtnerve import cli
+from mtnerve.config import config_from_dict
+from mtnerve.evaluate import EvalError, add_eval_arguments, evaluate, make_eval_env, run_eval
+from mtnerve.inference import load_policy
+from mtnerve.train import train
+
+REPO = Path(__file__).resolve().parent.parent
+ASSETS = Path(gymnasium.__file__).parent / "envs/mujoco/assets"
+
+
+def tiny_config(kind: str):
+    return config_from_dict({
+        "model": {"kind": kind, "hidden": 16, "propagation_steps": 2, "mlp_layers": [16, 16],
+                  "value_layers": [16, 16], "output_layers": [16]},
+        "env": {"walkers": ["Hopper", "HalfHumanoid"], "envs_per_walker": 1},
+        "ppo": {"steps_per_env": 32, "epochs": 1, "minibatch_size": 32},
+        "train": {"total_steps": 64, "checkpoint_every": 1, "progress": False, "seed": 2},
+        "wandb": {"mode": "disabled"},
+    })  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def nervenet_run(tmp_path_factory):
+    run = tmp_path_factory.mktemp("nervenet")
+    train(tiny_config("nervenet"), run)
+    return run
+
+
+@pytest.fixture(scope="module")
+def mlp_run(tmp_path_factory):
+    run = tmp_path_factory.mktemp("mlp")
+    train(tiny_config("mlp"), run)
+    return run
+
+
+def eval_args(*argv: str) -> argparse.Namespace:
+    return add_eval_arguments(argparse.ArgumentParser()).parse_args(list(argv))
+
+
+def run_json(capsys, *argv: str) -> dict:
+    assert run_eval(eval_args(*argv, "--json")) == 0
+    return json.loads(capsys.readouterr().out)
+
+
+def test_eval_reproduces_the_return_of_the_same_episodes_run_by_hand(nervenet_run, capsys):
+    got = run_json(capsys, "--checkpoint", str(nervenet_run), "--env", "mtnerve/Walker-Hopper-v0",
+                   "--episodes", "3", "--seed", "11")  # fmt: skip
+    policy = load_policy(nervenet_run)
+    env = gym.make("mtnerve/Walker-Hopper-v0")
+    returns, lengths = [], []
+    for i in range(3):
+        obs, _ = env.reset(seed=11 + i)
+        total, n, done = 0.0, 0, False
+        while not done:
+            obs, r, term, trunc, info = env.step(policy.act(obs, env.unwrapped.morphology, deterministic=True))
+            total, n, done = total + r, n + 1, term or trunc
+        returns.append(total), lengths.append(n)
+    assert got["returns"] == pytest.approx(returns, rel=1e-9)
+    assert got["lengths"] == lengths
+    assert got["mean_return"] == pytest.approx(sum(returns) / 3)
+    assert got["seeds"] == [11, 12, 13] and got["deterministic"] is True
+
+
+def test_eval_prints_mean_and_std_of_return_length_and_distance(nervenet_run, capsys):
+    assert run_eval(eval_args("--checkpoint", str(nervenet_run), "--env", "mtnerve/Walker-Hopper-v0", "--episodes", "2")) == 0
+    out = capsys.readouterr().out
+    for word in ("return:", "length:", "distance:", "±", "deterministic", "model nervenet"):
+        assert word in out
+
+
+def test_stochastic_eval_is_reproducible_and_differs_from_deterministic(nervenet_run):
+    kw = dict(episodes=2, seed=0, max_steps=40)
+    a = evaluate(nervenet_run, "mtnerve/Walker-HalfHumanoid-v0", deterministic=False, **kw)
+    b = evaluate(nervenet_run, "mtnerve/Walker-HalfHumanoid-v0", deterministic=False, **kw)
+    d = evaluate(nervenet_run, "mtnerve/Walker-HalfHumanoid-v0", **kw)
+    assert a.returns == b.returns and a.returns != d.returns
+
+
+def test_mass_and_strength_scales_reach_the_environment(nervenet_run):
+    policy = load_policy(nervenet_run)
+    base = make_eval_env(policy, "mtnerve/Walker-Hopper-v0")
+    env = make_eval_env(policy, "mtnerve/Walker-Hopper-v0", mass_scale=0.8, strength_scale=1.5)
+    assert env.unwrapped.total_mass() == pytest.approx(0.8 * base.unwrapped.total_mass())
+    assert env.unwrapped.model.actuator_gear[:, 0] == pytest.approx(1.5 * base.unwrapped.model.actuator_gear[:, 0])
+
+
+@pytest.mark.parametrize("xml", ["half_cheetah.xml", "walker2d_v5.xml"])
+def test_nervenet_drives_mjcf_bodies_nobody_in_this_project_wrote(nervenet_run, capsys, xml):
+    got = run_json(capsys, "--checkpoint", str(nervenet_run), "--xml", str(ASSETS / xml), "--episodes", "2",
+                   "--max-steps", "50")  # fmt: skip
+    assert len(got["returns"]) == 2 and all(1 <= n <= 50 for n in got["lengths"])
+    assert all(isinstance(r, float) for r in got["returns"])
+
+
+def _corrupt(run: Path, tmp_path: Path) -> str:
+    """A real checkpoint cut in half, as a full disk or a copy interrupted would leave it."""
+    data = load_policy(run).path
+    p = tmp_path / "corrupt.pt"
+    p.write_bytes(Path(data).read_bytes()[:20000])
+    return str(p)
+
+
+@pytest.mark.parametrize(
+    "case, message",
+    [
+        ("missing", "no such checkpoint"),
+        ("corrupt", "not a readable checkpoint"),
+        ("unknown_env", "unknown env id"),
+        ("gym_env", "not an mtnerve walker env"),
+        ("reacher", "reacher.xml"),
+        ("missing_xml", "no such MJCF file"),
+        ("generic_without_xml", "needs a body"),
+        ("mlp_foreign", "cannot drive body 'walker2d_v5'"),
+    ],
+)
+def test_eval_fails_clearly_with_exit_code_2(case, message, nervenet_run, mlp_run, tmp_path, capsys):
+    ckpt, target = str(nervenet_run), ["--env", "mtnerve/Walker-Hopper-v0"]
+    if case == "missing":
+        ckpt = str(tmp_path / "nope.pt")
+    elif case == "corrupt":
+        ckpt = _corrupt(nervenet_run, tmp_path)
+    elif case == "unknown_env":
+        target = ["--env", "mtnerve/Walker-Unicorn-v0"]
+    elif case == "gym_env":
+        target = ["--env", "Hopper-v5"]
+    elif case == "reacher":
+        target = ["--xml", str(ASSETS / "reacher.xml")]
+    elif case == "missing_xml":
+        target = ["--xml", str(tmp_path / "none.xml")]
+    elif case == "generic_without_xml":
+        target = ["--env", "mtnerve/Walker-v0"]
+    elif case == "mlp_foreign":
+        ckpt, target = str(mlp_run), ["--xml", str(ASSETS / "walker2d_v5.xml")]
+    assert run_eval(eval_args("--checkpoint", ckpt, *target)) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("mtnerve eval: error:") and message in err and "Traceback" not in err
+
+
+class _RunsCode:
+    def __init__(self, marker: Path) -> None:
+        self.marker = marker
+
+    def __reduce__(self):
+        return (os.system, (f"touch {self.marker}",))
+
+
+def _cli_has_eval() -> bool:
+    sub = next(a for a in cli.build_parser()._actions if isinstance(a, argparse._SubParsersAction))
+    return "eval" in sub.choices
+
+
+def test_checkpoint_holding_pickled_code_is_refused_by_eval_without_running_it(tmp_path, capsys):
+    marker = tmp_path / "pwned"
+    bad = tmp_path / "evil.pt"
+    torch.save({"format": "mtnerve-checkpoint", "version": 1, "payload": _RunsCode(marker)}, bad)
+    assert run_eval(eval_args("--checkpoint", str(bad), "--env", "mtnerve/Walker-Hopper-v0")) == 2
+    assert "refused" in capsys.readouterr().err
+    commands = [[sys.executable, "-m", "mtnerve.evaluate"]]
+    if _cli_has_eval():
+        commands.append([sys.executable, "-m", "mtnerve.cli", "eval"])
+    for cmd in commands:
+        proc = subprocess.run([*cmd, "--checkpoint", str(bad), "--env", "mtnerve/Walker-Hopper-v0"],
+                              cwd=REPO, capture_output=True, text=True, timeout=120)  # fmt: skip
+        assert proc.returncode == 2, proc.stderr
+        assert "refused" in proc.stderr and "Traceback" not in proc.stderr
+    assert not marker.exists()
+
+
+@pytest.mark.skipif(not _cli_has_eval(), reason="mtnerve/cli.py has no eval subcommand wired yet")
+def test_cli_eval_subcommand_runs_and_fails_cleanly(nervenet_run, tmp_path):
+    ok = subprocess.run([sys.executable, "-m", "mtnerve.cli", "eval", "--checkpoint", str(nervenet_run), "--env",
+                         "mtnerve/Walker-Hopper-v0", "--episodes", "1"], cwd=REPO, capture_output=True, text=True,
+                        timeout=120)  # fmt: skip
+    assert ok.returncode == 0 and "return:" in ok.stdout, ok.stderr
+    bad = subprocess.run([sys.executable, "-m", "mtnerve.cli", "eval", "--checkpoint", str(tmp_path / "x.pt"),
+                          "--env", "mtnerve/Walker-Hopper-v0"], cwd=REPO, capture_output=True, text=True, timeout=120)
+    assert bad.returncode == 2 and "no such checkpoint" in bad.stderr and "Traceback" not in bad.stderr
+
+
+def test_evaluate_needs_exactly_one_target(nervenet_run):
+    with pytest.raises(EvalError, match="exactly one"):
+        evaluate(nervenet_run)

@@ -1,0 +1,143 @@
+"""load_policy: a checkpoint becomes a policy that acts exactly like the trained one, on any body it supports."""
+
+import os
+from pathlib import Path
+
+import gymnasium
+import numpy as np
+import pytest
+import torch
+
+import mtnerve  # noqa: F401
+from mtnerve.checkpoint import CheckpointError
+from mtnerve.config import config_from_dict
+from mtnerve.inference import LoadedPolicy, UnsupportedBodyError, load_policy
+from mtnerve.morphology import Morphology
+from mtnerve.train import train
+from mtnerve.walkers import WALKER_SPECS
+
+ASSETS = Path(gymnasium.__file__).parent / "envs/mujoco/assets"
+
+
+def tiny_config(kind: str):
+    """Two walkers, one env each, one 32-step iteration, wandb off."""
+    return config_from_dict({
+        "model": {"kind": kind, "hidden": 16, "propagation_steps": 2, "mlp_layers": [16, 16],
+                  "value_layers": [16, 16], "output_layers": [16]},
+        "env": {"walkers": ["Hopper", "Wolf"], "envs_per_walker": 1},
+        "ppo": {"steps_per_env": 32, "epochs": 1, "minibatch_size": 32},
+        "train": {"total_steps": 64, "checkpoint_every": 1, "progress": False, "seed": 1},
+        "wandb": {"mode": "disabled"},
+    })  # fmt: skip
+
+
+@pytest.fixture(scope="module", params=["nervenet", "mlp"])
+def trained(request, tmp_path_factory):
+    run = tmp_path_factory.mktemp(f"run_{request.param}")
+    return run, train(tiny_config(request.param), run)
+
+
+def random_obs(m: Morphology, k: int, seed: int = 0) -> np.ndarray:
+    return np.random.default_rng(seed).normal(size=(k, m.obs_dim)).astype(np.float32)
+
+
+def test_loaded_policy_gives_same_actions_as_trained_policy_in_memory(trained):
+    run, result = trained
+    loaded = load_policy(run)
+    for task, walker in enumerate(["Hopper", "Wolf"]):
+        env_morph = Morphology.from_xml(WALKER_SPECS[walker].xml_path, name=walker)  # a new object, as an env has
+        obs = random_obs(env_morph, 7)
+        x = result.obs_normalizer.normalize(torch.from_numpy(obs), result.policy.morphologies[task])
+        with torch.inference_mode():
+            want = result.policy([x], [task], with_value=False).mean[0].clamp(-1, 1).numpy()
+        got = loaded.act(obs, env_morph)
+        assert got.shape == (7, env_morph.act_dim) and got.dtype == np.float32
+        np.testing.assert_allclose(got, want, rtol=0, atol=1e-6)
+
+
+def test_act_takes_one_observation_or_a_batch_and_clips_to_the_action_range(trained):
+    run, _ = trained
+    loaded = load_policy(run)
+    m = loaded.morphologies[0]
+    obs = random_obs(m, 4) * 50
+    batch = loaded.act(obs, m)
+    single = loaded.act(obs[1], m)
+    assert single.shape == (m.act_dim,)
+    np.testing.assert_allclose(single, batch[1], atol=1e-6)
+    tight = loaded.act(torch.from_numpy(obs), m, low=-0.01, high=0.01)
+    assert np.all(np.abs(tight) <= 0.01 + 1e-7)
+    with pytest.raises(ValueError, match="must be"):
+        loaded.act(np.zeros(m.obs_dim + 1), m)
+
+
+def test_stochastic_actions_are_reproducible_with_a_seeded_generator(trained):
+    loaded = load_policy(trained[0])
+    m = loaded.morphologies[0]
+    obs = random_obs(m, 3)
+    a = loaded.act(obs, m, deterministic=False, generator=torch.Generator().manual_seed(5))
+    b = loaded.act(obs, m, deterministic=False, generator=torch.Generator().manual_seed(5))
+    np.testing.assert_array_equal(a, b)
+    assert not np.allclose(a, loaded.act(obs, m))
+
+
+def test_loaded_policy_exposes_training_bodies_config_and_checkpoint(trained):
+    run, result = trained
+    loaded = load_policy(run)
+    assert isinstance(loaded, LoadedPolicy)
+    assert [m.name for m in loaded.morphologies] == ["Hopper", "Wolf"]
+    assert loaded.config == tiny_config(loaded.model_kind)
+    assert Path(loaded.path).parent == run / "checkpoints"
+    assert loaded.global_step == result.global_step
+    # the same body read from another file path is still the training body
+    assert loaded.task_of(Morphology.from_xml(WALKER_SPECS["Wolf"].xml_path, name="somewhere-else")) == 1
+
+
+def test_only_graph_models_drive_an_unseen_body(trained):
+    loaded = load_policy(trained[0])
+    foreign = Morphology.from_xml(ASSETS / "walker2d_v5.xml")
+    if loaded.model_kind == "nervenet":
+        assert loaded.supports(foreign)
+        assert loaded.act(random_obs(foreign, 2), foreign).shape == (2, foreign.act_dim)
+    else:
+        assert not loaded.supports(foreign)
+        with pytest.raises(UnsupportedBodyError, match="cannot drive body 'walker2d_v5'.*trained on"):
+            loaded.act(random_obs(foreign, 2), foreign)
+        assert isinstance(UnsupportedBodyError("x"), ValueError)
+
+
+class _RunsCode:
+    def __init__(self, marker: Path) -> None:
+        self.marker = marker
+
+    def __reduce__(self):
+        return (os.system, (f"touch {self.marker}",))
+
+
+def test_checkpoint_holding_pickled_code_is_refused_without_running_it(tmp_path):
+    marker = tmp_path / "pwned"
+    bad = tmp_path / "evil.pt"
+    torch.save({"format": "mtnerve-checkpoint", "version": 1, "payload": _RunsCode(marker)}, bad)
+    with pytest.raises(CheckpointError, match="refused"):
+        load_policy(bad)
+    assert not marker.exists()
+
+
+def test_init_from_checkpoint_copies_shared_weights_to_a_model_of_other_bodies(trained):
+    from mtnerve.models import build_model
+    from mtnerve.ppo.normalizer import ObsNormalizer
+    from mtnerve.inference import init_from_checkpoint
+
+    run, _ = trained
+    loaded = load_policy(run)
+    if loaded.model_kind != "nervenet":
+        pytest.skip("fine-tuning onto other bodies needs a graph model")
+    other = [Morphology.from_xml(WALKER_SPECS["Ostrich"].xml_path, name="Ostrich")]
+    fresh = build_model(loaded.config.model, other)
+    norm = ObsNormalizer()
+    report = init_from_checkpoint(fresh, run, norm)
+    assert report.normalizer and report.loaded and all(k.startswith("value_mlps") for k in report.skipped)
+    obs = random_obs(other[0], 3)
+    with torch.inference_mode():
+        want = loaded.act(obs, other[0])
+        got = fresh([norm.normalize(torch.from_numpy(obs), other[0])], [other[0]], with_value=False).mean[0]
+    np.testing.assert_allclose(got.clamp(-1, 1).numpy(), want, atol=1e-6)

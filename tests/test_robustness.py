@@ -1,0 +1,86 @@
+"""The robustness sweep: the study's levels, ratios to the unperturbed body, and resumable cells."""
+
+import csv
+import json
+import math
+
+import pytest
+
+import mtnerve  # noqa: F401
+from mtnerve.config import config_from_dict
+from mtnerve.robustness import CELLS_FILE, STUDY_LEVELS, factors_for, run_sweep
+from mtnerve.train import train
+
+SMALL = dict(episodes=1, seed=0, grid=(0.5, 1.0, 1.5), max_steps=15, progress=False, plots=False)
+
+
+@pytest.fixture(scope="module")
+def ckpt(tmp_path_factory):
+    run = tmp_path_factory.mktemp("run")
+    cfg = config_from_dict({
+        "model": {"kind": "nervenet", "hidden": 16, "propagation_steps": 2, "value_layers": [16, 16], "output_layers": [16]},
+        "env": {"walkers": ["Hopper", "Wolf"], "envs_per_walker": 1},
+        "ppo": {"steps_per_env": 32, "epochs": 1, "minibatch_size": 32},
+        "train": {"total_steps": 64, "checkpoint_every": 1, "progress": False, "seed": 4},
+        "wandb": {"mode": "disabled"},
+    })  # fmt: skip
+    train(cfg, run)
+    return run
+
+
+def test_study_levels_are_the_fact_sheets_levels_divided_by_the_original_value():
+    assert STUDY_LEVELS["Hopper"]["mass"] == (0.95, 0.9, 0.85, 0.8, 0.75)
+    assert STUDY_LEVELS["HalfHumanoid"]["strength"] == (1.5, 2.0, 2.5, 3.0, 3.5)
+    assert STUDY_LEVELS["Horse"]["mass"] == STUDY_LEVELS["Wolf"]["mass"] == (1.2, 1.4, 1.6, 1.8, 2.0)
+    assert STUDY_LEVELS["Ostrich"]["mass"] == pytest.approx((350 / 300, 400 / 300, 1.5, 500 / 300, 550 / 300))
+    for w in ("Horse", "Wolf", "Ostrich"):
+        assert STUDY_LEVELS[w]["strength"] == (0.9, 0.8, 0.7, 0.6, 0.5)
+    fs = factors_for("Hopper", "strength")
+    assert fs == sorted(fs) and 1.0 in fs and {0.5, 0.75, 1.25, 1.5, 2.25} <= set(fs)
+
+
+def read_csv(path):
+    with open(path) as f:
+        return list(csv.DictReader(f))
+
+
+def test_sweep_writes_tables_and_ratio_at_factor_one_is_one(ckpt, tmp_path):
+    res = run_sweep([ckpt], tmp_path, walkers=["Hopper"], **{**SMALL, "plots": True})
+    rows = read_csv(tmp_path / "results.csv")
+    assert list(rows[0])[:8] == ["checkpoint", "model", "walker", "kind", "factor", "mean", "std", "ratio"]
+    ones = [r for r in rows if float(r["factor"]) == 1.0]
+    assert {r["kind"] for r in ones} == {"mass", "strength"}
+    assert all(float(r["ratio"]) == 1.0 for r in ones)
+    assert {float(r["factor"]) for r in rows if r["kind"] == "mass"} == set(factors_for("Hopper", "mass", (0.5, 1.0, 1.5)))
+    summary = (tmp_path / "summary.md").read_text()
+    assert "## mass" in summary and "## strength" in summary and "nervenet (" in summary and "Hopper" in summary
+    assert (tmp_path / "robustness.png").stat().st_size > 1000
+    # one cell per distinct (mass, strength) env: the unperturbed body is evaluated once
+    assert len(res.computed) == len(factors_for("Hopper", "mass", (0.5, 1.0, 1.5))) + len(
+        factors_for("Hopper", "strength", (0.5, 1.0, 1.5))) - 1
+
+
+def test_rerun_of_an_interrupted_sweep_computes_only_the_missing_cells(ckpt, tmp_path):
+    first = run_sweep([ckpt], tmp_path, walkers=["Hopper"], workers=1, **SMALL)
+    full = run_sweep([ckpt], tmp_path, walkers=["Hopper", "Wolf"], workers=2, **SMALL)
+    assert full.skipped == len(first.computed)
+    assert {c.walker for c in full.computed} == {"Wolf"}
+    cells = tmp_path / CELLS_FILE
+    lines = cells.read_text().splitlines()
+    assert len(lines) == len(first.computed) + len(full.computed)
+    # drop two finished cells and tear the last line, as a kill would
+    dropped = [json.loads(lines[1]), json.loads(lines[-1])]
+    cells.write_text("\n".join(lines[:1] + lines[2:-1]) + "\n" + lines[-1][:25])
+    again = run_sweep([ckpt], tmp_path, walkers=["Hopper", "Wolf"], workers=1, **SMALL)
+    assert sorted((c.walker, c.mass, c.strength) for c in again.computed) == sorted(
+        (d["walker"], d["mass"], d["strength"]) for d in dropped)
+    # two workers and one give the same numbers (fixed seeds, deterministic actions)
+    by_cell = {(r["walker"], r["kind"], r["factor"]): r["mean"] for r in full.rows}
+    assert by_cell == pytest.approx({(r["walker"], r["kind"], r["factor"]): r["mean"] for r in again.rows})
+    assert all(math.isfinite(r["ratio"]) for r in again.rows)
+
+
+def test_changed_settings_are_new_cells(ckpt, tmp_path):
+    run_sweep([ckpt], tmp_path, walkers=["Hopper"], workers=1, **SMALL)
+    other = run_sweep([ckpt], tmp_path, walkers=["Hopper"], workers=1, **{**SMALL, "seed": 9})
+    assert other.skipped == 0 and other.computed
