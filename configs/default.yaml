@@ -1,0 +1,25 @@
+# A small multi-task run over all five walkers that finishes in a few minutes on 2 CPU cores:
+#   mtnerve train --config configs/default.yaml
+# The same NerveNet as configs/nervenet_multitask.yaml with a shorter run, shorter rollouts and
+# fewer, larger minibatches (fast on a CPU); the returns and episode lengths of every walker rise
+# within this budget (alive bonus first, then forward speed).
+model:
+  kind: nervenet
+  hidden: 64
+  propagation_steps: 4
+  value: mlp
+env:
+  walkers: [HalfHumanoid, Hopper, Horse, Ostrich, Wolf]
+  envs_per_walker: 2
+ppo:
+  steps_per_env: 256
+  epochs: 5
+  minibatch_size: 640
+  lr: 1.0e-3
+  lr_schedule: linear
+  max_grad_norm: 5.0
+train:
+  total_steps: 150000
+  seed: 0
+  torch_threads: 1
+  checkpoint_every: 5

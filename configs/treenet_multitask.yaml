@@ -1,0 +1,34 @@
+# Multi-task treenet (baseline) over the five walkers (the paper's Table 2 setting).
+#   mtnerve train --config configs/treenet_multitask.yaml
+# NerveNet computed a gradient per task on a minibatch of 64 and averaged them; one mixed
+# minibatch of 64 samples per body (5 x 64 = 320) with the per-task average (task_weighting: task)
+# is the same estimator in one backward pass. 2 envs x 1024 steps = 2048 samples per body per
+# iteration, close to the paper's 2050 timesteps per batch.
+model:
+  kind: treenet
+  hidden: 64
+  propagation_steps: 1  # TreeNet: a star graph, one step
+  aggregation: mean
+  update: gru
+  value: mlp
+env:
+  walkers: [HalfHumanoid, Hopper, Horse, Ostrich, Wolf]
+  envs_per_walker: 2
+ppo:
+  steps_per_env: 1024
+  epochs: 10
+  minibatch_size: 320
+  gamma: 0.99
+  gae_lambda: 0.95
+  clip_coef: 0.2
+  lr: 3.0e-4
+  lr_schedule: linear
+  max_grad_norm: 5.0
+  target_kl: 0.01
+  task_weighting: task
+train:
+  total_steps: 5000000
+  seed: 0
+  torch_threads: 1
+  checkpoint_every: 5
+  keep_checkpoints: 3

@@ -1,0 +1,76 @@
+"""The ``mtnerve`` command line. Subcommands register themselves in :func:`build_parser`.
+
+    mtnerve train --config configs/default.yaml [--run-dir DIR] [--total-steps N] [--seed S] [key=value ...]
+    mtnerve train --resume DIR [key=value ...]
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+from mtnerve.config import ConfigError
+
+RUNS_DIR = Path("runs")
+
+
+def _add_train(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "train",
+        help="train a policy with multi-task PPO",
+        description="Train one shared policy with multi-task PPO, or continue a run with --resume.",
+    )
+    src = p.add_mutually_exclusive_group(required=True)
+    src.add_argument("--config", type=Path, help="YAML config file (see configs/)")
+    src.add_argument("--resume", type=Path, metavar="DIR", help="continue the run in DIR from its newest checkpoint")
+    p.add_argument("--run-dir", type=Path, help="where the run writes config.yaml, metrics.jsonl and checkpoints/")
+    p.add_argument("--total-steps", type=int, help="env steps summed over all bodies (= train.total_steps=N)")
+    p.add_argument("--seed", type=int, help="= train.seed=S")
+    p.add_argument("overrides", nargs="*", metavar="key=value", help="dotted config overrides, e.g. ppo.lr=1e-4")
+    p.set_defaults(func=_run_train)
+
+
+def _run_train(args: argparse.Namespace) -> int:
+    from mtnerve.checkpoint import CheckpointError
+    from mtnerve.config import load_config
+    from mtnerve.train import TrainingError, resume_config, train
+
+    overrides = list(args.overrides)
+    if args.total_steps is not None:
+        overrides.append(f"train.total_steps={args.total_steps}")
+    if args.seed is not None:
+        overrides.append(f"train.seed={args.seed}")
+    try:
+        if args.resume is not None:
+            if args.run_dir is not None and args.run_dir != args.resume:
+                raise ConfigError("--run-dir: a resumed run stays in its own directory (given by --resume)")
+            cfg = resume_config(args.resume, overrides)
+            run_dir = args.resume
+        else:
+            cfg = load_config(args.config, overrides)
+            run_dir = args.run_dir or RUNS_DIR / f"{args.config.stem}-{time.strftime('%Y%m%d-%H%M%S')}"
+        print(f"run dir: {run_dir}", file=sys.stderr)
+        result = train(cfg, run_dir, resume=args.resume is not None)
+    except (ConfigError, CheckpointError, TrainingError) as exc:
+        print(f"mtnerve train: error: {exc}", file=sys.stderr)
+        return 2 if isinstance(exc, ConfigError) else 1
+    print(f"done: {result.global_step} env steps in {result.iteration} iterations; run dir {result.run_dir}", file=sys.stderr)
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="mtnerve", description="One shared graph policy for many robot bodies.")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    _add_train(sub)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    return args.func(args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,23 @@
+"""Multi-task PPO: rollouts over many bodies, GAE, normalisation, and the clipped update."""
+
+from mtnerve.ppo.buffer import RolloutBuffer, TaskBatch
+from mtnerve.ppo.gae import compute_gae
+from mtnerve.ppo.normalizer import ObsNormalizer, RewardScaler, RunningMeanStd
+from mtnerve.ppo.ppo import NonFiniteError, PPOUpdater, explained_variance, ppo_loss
+from mtnerve.ppo.rollout import Episode, TaskEnvs, collect_rollout
+
+__all__ = [
+    "Episode",
+    "NonFiniteError",
+    "ObsNormalizer",
+    "PPOUpdater",
+    "RewardScaler",
+    "RolloutBuffer",
+    "RunningMeanStd",
+    "TaskBatch",
+    "TaskEnvs",
+    "collect_rollout",
+    "compute_gae",
+    "explained_variance",
+    "ppo_loss",
+]

@@ -1,0 +1,191 @@
+"""The PPO update of one shared policy over many bodies (Schulman et al. 2017; NerveNet's multi-task rule).
+
+Per minibatch (samples drawn from every body and every time step of the rollout)::
+
+    Â      = (A − mean A) / (std A + 1e-8)                     advantages normalised over the minibatch
+    ρ      = exp(log π(a|s) − log π_old(a|s))
+    L_pg   = mean max(−Â ρ, −Â clip(ρ, 1 ± ε))                 clipped surrogate
+    L_v    = ½ mean (V − R)²   (or ½ mean max((V − R)², (V_old + clip(V − V_old, ±ε) − R)²))
+    L      = L_pg + c_v L_v − c_e H
+
+Each mean is taken per body and the bodies' means are averaged with equal weight
+(``task_weighting="task"``, the same as averaging per-task gradients as NerveNet does), or taken
+over all samples (``"sample"``). Gradients are clipped by global norm; Adam with eps 1e-5.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+from mtnerve.config import PPOConfig
+from mtnerve.models.base import Policy, gaussian_entropy, gaussian_log_prob
+from mtnerve.ppo.buffer import TaskBatch
+
+
+class NonFiniteError(RuntimeError):
+    """A loss, gradient or parameter became NaN/inf; the update stops before touching the weights."""
+
+
+@dataclass
+class Minibatch:
+    """One minibatch as groups: ``tasks[g]`` is the task of group ``g``, the other lists hold its rows."""
+
+    tasks: list[int]
+    obs: list[Tensor]
+    actions: list[Tensor]
+    logprobs: list[Tensor]
+    values: list[Tensor]
+    advantages: list[Tensor]
+    returns: list[Tensor]
+
+
+def make_minibatch(batches: list[TaskBatch], idx: Tensor, offsets: Tensor) -> Minibatch:
+    """Gather the rows ``idx`` (indices into the concatenation of all tasks' samples) grouped by task."""
+    task_of = torch.searchsorted(offsets[1:], idx, right=True)
+    mb = Minibatch([], [], [], [], [], [], [])
+    for i, b in enumerate(batches):
+        local = idx[task_of == i] - offsets[i]
+        if local.numel() == 0:
+            continue
+        mb.tasks.append(i)
+        mb.obs.append(b.obs[local])
+        mb.actions.append(b.actions[local])
+        mb.logprobs.append(b.logprobs[local])
+        mb.values.append(b.values[local])
+        mb.advantages.append(b.advantages[local])
+        mb.returns.append(b.returns[local])
+    return mb
+
+
+def ppo_loss(policy: Policy, mb: Minibatch, cfg: PPOConfig) -> tuple[Tensor, dict[str, Tensor]]:
+    """The total loss of one minibatch and its parts (detached), per the module docstring."""
+    out = policy(mb.obs, mb.tasks, with_value=True)
+    adv = torch.cat(mb.advantages)
+    if cfg.norm_adv and adv.numel() > 1:
+        adv = (adv - adv.mean()) / (adv.std() + 1e-8)
+    adv_groups = adv.split([a.numel() for a in mb.advantages])
+
+    pg, vl, ent, kls, clipfracs = [], [], [], [], []
+    for g in range(len(mb.tasks)):
+        newlogp = gaussian_log_prob(out.mean[g], out.log_std[g], mb.actions[g])
+        logratio = newlogp - mb.logprobs[g]
+        ratio = logratio.exp()
+        a = adv_groups[g]
+        pg.append(torch.max(-a * ratio, -a * ratio.clamp(1 - cfg.clip_coef, 1 + cfg.clip_coef)))
+        v = out.value[g]
+        if cfg.clip_value_loss:
+            v_clipped = mb.values[g] + (v - mb.values[g]).clamp(-cfg.clip_coef, cfg.clip_coef)
+            vl.append(0.5 * torch.max((v - mb.returns[g]).pow(2), (v_clipped - mb.returns[g]).pow(2)))
+        else:
+            vl.append(0.5 * (v - mb.returns[g]).pow(2))
+        ent.append(gaussian_entropy(out.log_std[g]).expand_as(newlogp))
+        with torch.no_grad():
+            kls.append((ratio - 1) - logratio)
+            clipfracs.append(((ratio - 1).abs() > cfg.clip_coef).float())
+
+    if cfg.task_weighting == "task":
+        reduce = lambda parts: torch.stack([p.mean() for p in parts]).mean()  # noqa: E731
+    else:
+        reduce = lambda parts: torch.cat(parts).mean()  # noqa: E731
+    pg_loss, v_loss, entropy = reduce(pg), reduce(vl), reduce(ent)
+    loss = pg_loss + cfg.vf_coef * v_loss - cfg.ent_coef * entropy
+    parts = {
+        "policy_loss": pg_loss.detach(),
+        "value_loss": v_loss.detach(),
+        "entropy": entropy.detach(),
+        "approx_kl": torch.cat(kls).mean(),
+        "clipfrac": torch.cat(clipfracs).mean(),
+    }
+    return loss, parts
+
+
+def explained_variance(values: Tensor, returns: Tensor) -> float:
+    """1 − Var[R − V] / Var[R]; NaN when the returns are constant."""
+    var = returns.var()
+    return float("nan") if var == 0 else float(1 - (returns - values).var() / var)
+
+
+class PPOUpdater:
+    """Owns the optimiser and the learning-rate schedule of one run."""
+
+    def __init__(self, policy: Policy, cfg: PPOConfig) -> None:
+        self.policy, self.cfg = policy, cfg
+        self.optimizer = torch.optim.Adam(policy.parameters(), lr=cfg.lr, eps=cfg.adam_eps)
+        self.lr = cfg.lr  # the current base lr (changed by the schedule)
+
+    # ------------------------------------------------------------------ learning rate
+    def start_iteration(self, progress: float) -> float:
+        """Set the lr for an iteration starting at ``progress`` = steps done / total steps ∈ [0, 1)."""
+        if self.cfg.lr_schedule == "linear":
+            self.lr = self.cfg.lr * (1.0 - progress)
+        for group in self.optimizer.param_groups:
+            group["lr"] = self.lr
+        return self.lr
+
+    def _adapt_lr(self, kl: float) -> None:
+        if self.cfg.lr_schedule != "kl_adaptive":
+            return
+        if kl > 2.0 * self.cfg.target_kl:
+            self.lr = max(self.cfg.lr_min, self.lr / 1.5)
+        elif kl < 0.5 * self.cfg.target_kl:
+            self.lr = min(self.cfg.lr_max, self.lr * 1.5)
+
+    # ------------------------------------------------------------------ update
+    def update(self, batches: list[TaskBatch]) -> dict[str, float]:
+        cfg = self.cfg
+        sizes = torch.tensor([b.obs.shape[0] for b in batches])
+        offsets = torch.cat([torch.zeros(1, dtype=torch.long), sizes.cumsum(0)])
+        total = int(offsets[-1])
+        sums: dict[str, float] = {}
+        steps = 0
+        grad_norm = torch.tensor(0.0)
+        epochs_run = 0
+        for _ in range(cfg.epochs):
+            epochs_run += 1
+            perm = torch.randperm(total)
+            epoch_kl, epoch_mbs = 0.0, 0
+            for start in range(0, total, cfg.minibatch_size):
+                mb = make_minibatch(batches, perm[start : start + cfg.minibatch_size], offsets)
+                loss, parts = ppo_loss(self.policy, mb, cfg)
+                if not torch.isfinite(loss):
+                    raise NonFiniteError(
+                        f"PPO loss is {loss.item()} (policy {parts['policy_loss'].item()}, value {parts['value_loss'].item()}); "
+                        "stopping before the weights change"
+                    )
+                self.optimizer.zero_grad(set_to_none=True)
+                loss.backward()
+                grad_norm = torch.nn.utils.clip_grad_norm_(self.policy.parameters(), cfg.max_grad_norm)
+                if not torch.isfinite(grad_norm):
+                    raise NonFiniteError(f"gradient norm is {grad_norm.item()}; stopping before the weights change")
+                self.optimizer.step()
+                for k, v in parts.items():
+                    sums[k] = sums.get(k, 0.0) + float(v)
+                steps += 1
+                epoch_kl += float(parts["approx_kl"])
+                epoch_mbs += 1
+            if cfg.kl_early_stop and epoch_kl / epoch_mbs > 1.5 * cfg.target_kl:
+                break
+        for name, p in self.policy.named_parameters():
+            if not torch.isfinite(p).all():
+                raise NonFiniteError(f"parameter {name} is no longer finite after the update")
+
+        stats = {k: v / steps for k, v in sums.items()}
+        self._adapt_lr(stats["approx_kl"])
+        values = torch.cat([b.values for b in batches])
+        returns = torch.cat([b.returns for b in batches])
+        stats["explained_variance"] = explained_variance(values, returns)
+        stats["grad_norm"] = float(grad_norm)
+        stats["epochs"] = epochs_run
+        stats["lr"] = self.optimizer.param_groups[0]["lr"]
+        return stats
+
+    # ------------------------------------------------------------------ state
+    def state_dict(self) -> dict:
+        return {"optimizer": self.optimizer.state_dict(), "lr": float(self.lr)}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.lr = float(state["lr"])

@@ -1,0 +1,197 @@
+"""Rollout collection: every environment of every body, one batched policy forward per control step.
+
+Each body's environments are a plain list stepped in a loop with manual reset (:class:`TaskEnvs`)
+rather than a ``gymnasium.vector.SyncVectorEnv``: the environments have different observation
+shapes across bodies anyway, manual reset keeps the final observation of a truncated episode in
+hand for bootstrapping without autoreset bookkeeping, and it skips the vector env's per-step info
+merging (``tools/bench_training.py`` measures both).
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+
+import gymnasium as gym
+import numpy as np
+import torch
+from torch import Tensor
+
+from mtnerve.models.base import Policy, gaussian_log_prob
+from mtnerve.morphology import Morphology
+from mtnerve.ppo.buffer import RolloutBuffer
+from mtnerve.ppo.normalizer import ObsNormalizer, RewardScaler
+
+
+@dataclass
+class Episode:
+    """One finished episode, in raw (unscaled) reward."""
+
+    task: int
+    ret: float
+    length: int
+    distance: float
+
+
+class TaskEnvs:
+    """The ``n`` environments of one body, stepped one after another, reset by hand when done."""
+
+    def __init__(self, env_fns: Sequence[Callable[[], gym.Env]]) -> None:
+        self.envs = [fn() for fn in env_fns]
+        self.n = len(self.envs)
+        self.morphology: Morphology = self.envs[0].unwrapped.morphology
+        space = self.envs[0].action_space
+        self.low, self.high = space.low.astype(np.float32), space.high.astype(np.float32)
+        self.obs = np.zeros((self.n, self.morphology.obs_dim), dtype=np.float32)
+        self.ep_return = np.zeros(self.n)
+        self.ep_length = np.zeros(self.n, dtype=np.int64)
+
+    def reset(self, seed: int) -> np.ndarray:
+        for j, env in enumerate(self.envs):
+            self.obs[j], _ = env.reset(seed=seed + j)
+        self.ep_return[:] = 0.0
+        self.ep_length[:] = 0
+        return self.obs
+
+    def step(self, actions: np.ndarray, task: int):
+        """actions ``(n, act_dim)`` → ``(next_obs (n, d), reward (n,), terminated (n,), truncated (n,),
+        final_obs {env: obs}, finished episodes)``. ``next_obs`` holds the reset observation where an
+        episode ended; its last observation is in ``final_obs``."""
+        actions = np.clip(actions, self.low, self.high)
+        reward = np.zeros(self.n, dtype=np.float64)
+        terminated = np.zeros(self.n, dtype=bool)
+        truncated = np.zeros(self.n, dtype=bool)
+        final_obs: dict[int, np.ndarray] = {}
+        finished: list[Episode] = []
+        for j, env in enumerate(self.envs):
+            obs, r, term, trunc, info = env.step(actions[j])
+            reward[j], terminated[j], truncated[j] = r, term, trunc
+            self.ep_return[j] += r
+            self.ep_length[j] += 1
+            if term or trunc:
+                final_obs[j] = obs
+                finished.append(Episode(task, float(self.ep_return[j]), int(self.ep_length[j]), float(info.get("distance", 0.0))))
+                self.ep_return[j], self.ep_length[j] = 0.0, 0
+                obs, _ = env.reset()
+            self.obs[j] = obs
+        return self.obs, reward, terminated, truncated, final_obs, finished
+
+    def close(self) -> None:
+        for env in self.envs:
+            env.close()
+
+
+@dataclass
+class RolloutTimes:
+    env_s: float = 0.0
+    policy_s: float = 0.0
+    episodes: list[Episode] = field(default_factory=list)
+
+
+def sample_actions(policy: Policy, obs: list[Tensor], bodies: Sequence[int]):
+    """One forward for all groups: ``(actions, logprobs, values)`` per group, shapes ``(k, A)``, ``(k,)``, ``(k,)``."""
+    out = policy(obs, list(bodies), with_value=True)
+    actions, logprobs = [], []
+    for mean, log_std in zip(out.mean, out.log_std):
+        a = mean + torch.randn_like(mean) * log_std.exp()
+        actions.append(a)
+        logprobs.append(gaussian_log_prob(mean, log_std, a))
+    return actions, logprobs, out.value
+
+
+def collect_rollout(
+    policy: Policy,
+    tasks: list[TaskEnvs],
+    buffer: RolloutBuffer,
+    obs_norm: ObsNormalizer | None,
+    reward_scaler: RewardScaler | None,
+    num_steps: int,
+) -> RolloutTimes:
+    """Fill the first ``num_steps`` rows of ``buffer`` from the environments' current state."""
+    times = RolloutTimes()
+    morphs = [t.morphology for t in tasks]
+    n = buffer.n
+    bodies = list(range(len(tasks)))
+
+    def normalize(raw: list[Tensor], update: bool) -> list[Tensor]:
+        if obs_norm is None:
+            return raw
+        if update:
+            obs_norm.update(raw, morphs)
+        return [obs_norm.normalize(x, m) for x, m in zip(raw, morphs)]
+
+    buffer.steps = num_steps
+    buffer.final_values[:num_steps] = 0.0
+    with torch.inference_mode():
+        for t in range(num_steps):
+            t0 = time.perf_counter()
+            obs = normalize([torch.from_numpy(task.obs) for task in tasks], update=True)
+            actions, logprobs, values = sample_actions(policy, obs, bodies)
+            for i in bodies:
+                buffer.obs[i][t] = obs[i]
+                buffer.actions[i][t] = actions[i]
+            buffer.logprobs[t] = torch.cat(logprobs)
+            buffer.values[t] = torch.cat(values)
+            t1 = time.perf_counter()
+
+            rewards = np.zeros(len(tasks) * n)
+            boot_s = 0.0
+            for i, task in enumerate(tasks):
+                _, r, term, trunc, final_obs, finished = task.step(actions[i].numpy(), i)
+                cols = slice(i * n, (i + 1) * n)
+                rewards[cols] = r
+                buffer.terminated[t, cols] = torch.from_numpy(term)
+                buffer.truncated[t, cols] = torch.from_numpy(trunc)
+                times.episodes += finished
+                # Truncated (time limit) episodes are bootstrapped with V(final obs); rare, so one small forward.
+                boot = [j for j, o in final_obs.items() if trunc[j] and not term[j]]
+                if boot:
+                    t2 = time.perf_counter()
+                    raw = torch.from_numpy(np.stack([final_obs[j] for j in boot]))
+                    x = obs_norm.normalize(raw, morphs[i]) if obs_norm is not None else raw
+                    v = policy([x], [i], with_value=True).value[0]
+                    buffer.final_values[t, [i * n + j for j in boot]] = v
+                    boot_s += time.perf_counter() - t2
+            t3 = time.perf_counter()
+            rewards_t = torch.from_numpy(rewards)
+            done = buffer.terminated[t] | buffer.truncated[t]
+            buffer.rewards[t] = reward_scaler(rewards_t, done) if reward_scaler is not None else rewards_t.float()
+            times.policy_s += t1 - t0 + boot_s
+            times.env_s += t3 - t1 - boot_s
+
+        t0 = time.perf_counter()
+        obs = normalize([torch.from_numpy(task.obs) for task in tasks], update=False)
+        buffer.last_values[:] = torch.cat(policy(obs, bodies, with_value=True).value)
+        times.policy_s += time.perf_counter() - t0
+    return times
+
+
+# ---------------------------------------------------------------------- environments from a config
+def task_names(env_cfg) -> list[str]:
+    """The name of each task (body), in task order: the walkers, then the MJCF files' stems."""
+    from pathlib import Path
+
+    return list(env_cfg.walkers) + [Path(x).stem for x in env_cfg.xml_files]
+
+
+def make_env_fn(env_cfg, task: int, body_nodes: bool = False) -> Callable[[], gym.Env]:
+    """A constructor of one environment of task ``task`` (the checker is off: it costs per step)."""
+    from mtnerve.envs import GENERIC_ENV_ID, env_id
+
+    kwargs = dict(env_cfg.env_kwargs, body_nodes=body_nodes)
+    if task < len(env_cfg.walkers):
+        name = env_id(env_cfg.walkers[task])
+    else:
+        name = GENERIC_ENV_ID
+        kwargs["xml_file"] = env_cfg.xml_files[task - len(env_cfg.walkers)]
+    return lambda: gym.make(name, disable_env_checker=True, **kwargs)
+
+
+def task_morphologies(env_cfg, body_nodes: bool = False) -> list[Morphology]:
+    """Each task's Morphology, built from its MJCF file without making an environment."""
+    from mtnerve.walkers import WALKER_SPECS
+
+    out = [Morphology.from_xml(WALKER_SPECS[w].xml_path, body_nodes=body_nodes, name=w) for w in env_cfg.walkers]
+    out += [Morphology.from_xml(x, body_nodes=body_nodes) for x in env_cfg.xml_files]
+    return out

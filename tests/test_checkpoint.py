@@ -1,0 +1,112 @@
+"""Checkpoints: round trip, refusal of code-carrying pickles, and clear errors on mismatch."""
+
+import os
+from pathlib import Path
+
+import pytest
+import torch
+
+from mtnerve.checkpoint import (
+    FORMAT,
+    VERSION,
+    CheckpointError,
+    check_compatible,
+    list_checkpoints,
+    load_checkpoint,
+    load_policy_state,
+    restore_policy,
+)
+from mtnerve.config import config_from_dict
+from mtnerve.models import build_model
+from mtnerve.ppo.rollout import task_morphologies
+from mtnerve.train import train
+
+
+def tiny_config(*overrides: str, kind: str = "nervenet"):
+    """Two bodies, 2 envs each, 32 steps per env (one iteration = 128 env steps), wandb off."""
+    base = {
+        "model": {"kind": kind, "hidden": 16, "propagation_steps": 2, "mlp_layers": [16, 16], "value_layers": [16, 16],
+                  "output_layers": [16]},
+        "env": {"walkers": ["Hopper", "Wolf"], "envs_per_walker": 2},
+        "ppo": {"steps_per_env": 32, "epochs": 2, "minibatch_size": 64},
+        "train": {"total_steps": 256, "checkpoint_every": 1, "keep_checkpoints": 2, "progress": False, "seed": 3},
+        "wandb": {"mode": "disabled"},
+    }  # fmt: skip
+    return config_from_dict(base, list(overrides))
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    run_dir = tmp_path_factory.mktemp("run")
+    return train(tiny_config(), run_dir)
+
+
+def test_checkpoint_round_trip_restores_identical_actions_and_normalizer(trained):
+    ckpt = load_checkpoint(trained.run_dir)
+    assert ckpt["global_step"] == trained.global_step == 256
+    policy, norm, cfg = restore_policy(ckpt)
+    assert cfg == tiny_config()
+    torch.testing.assert_close(norm.rms.mean, trained.obs_normalizer.rms.mean, rtol=0, atol=0)
+    torch.testing.assert_close(norm.rms.var, trained.obs_normalizer.rms.var, rtol=0, atol=0)
+    bodies = task_morphologies(cfg.env)
+    raw = [torch.randn(7, m.obs_dim) for m in bodies]
+    with torch.no_grad():
+        a = trained.policy([trained.obs_normalizer.normalize(x, m) for x, m in zip(raw, bodies)], [0, 1])
+        b = policy([norm.normalize(x, m) for x, m in zip(raw, bodies)], [0, 1])
+    for x, y in zip(a.mean + a.log_std + a.value, b.mean + b.log_std + b.value):
+        torch.testing.assert_close(x, y, rtol=0, atol=0)
+
+
+def test_checkpoint_holds_the_run_state(trained):
+    ckpt = load_checkpoint(trained.run_dir)
+    for key in ("policy", "obs_normalizer", "reward_scaler", "updater", "rng", "config", "bodies", "iteration"):
+        assert key in ckpt
+    assert [b["name"] for b in ckpt["bodies"]] == ["Hopper", "Wolf"]
+    assert len(list_checkpoints(trained.run_dir)) == 2  # keep_checkpoints
+
+
+class _RunsCode:
+    def __init__(self, marker: Path) -> None:
+        self.marker = marker
+
+    def __reduce__(self):
+        return (os.system, (f"touch {self.marker}",))
+
+
+def test_checkpoint_with_a_code_running_pickle_is_refused_without_running_it(tmp_path):
+    marker = tmp_path / "marker"
+    path = tmp_path / "evil.pt"
+    torch.save({"format": FORMAT, "version": VERSION, "policy": _RunsCode(marker)}, path)
+    with pytest.raises(CheckpointError, match="refused"):
+        load_checkpoint(path)
+    assert not marker.exists()
+
+
+def test_torn_checkpoint_file_gives_a_clear_error(tmp_path, trained):
+    good = list_checkpoints(trained.run_dir)[-1].read_bytes()
+    torn = tmp_path / "ckpt_0000001.pt"
+    torn.write_bytes(good[: len(good) // 2])
+    with pytest.raises(CheckpointError, match="not a readable checkpoint"):
+        load_checkpoint(torn)
+
+
+def test_checkpoint_for_another_model_kind_is_refused_naming_it(trained):
+    ckpt = load_checkpoint(trained.run_dir)
+    other = tiny_config(kind="mlp")
+    with pytest.raises(CheckpointError, match="model.kind: checkpoint 'nervenet' vs config 'mlp'"):
+        check_compatible(ckpt, other, task_morphologies(other.env))
+
+
+def test_checkpoint_for_other_bodies_is_refused(trained):
+    ckpt = load_checkpoint(trained.run_dir)
+    other = tiny_config("env.walkers=[Hopper, Horse]")
+    with pytest.raises(CheckpointError, match="bodies"):
+        check_compatible(ckpt, other, task_morphologies(other.env))
+
+
+def test_weights_of_other_shapes_give_a_clear_error(trained):
+    ckpt = load_checkpoint(trained.run_dir)
+    cfg = tiny_config("model.hidden=32")
+    policy = build_model(cfg.model, task_morphologies(cfg.env))
+    with pytest.raises(CheckpointError, match="do not fit"):
+        load_policy_state(policy, ckpt)

@@ -1,0 +1,70 @@
+"""Configs: every shipped file loads; bad values are refused before any work, naming the key."""
+
+from pathlib import Path
+
+import pytest
+import yaml
+
+from mtnerve.config import Config, ConfigError, config_from_dict, load_config, save_config
+
+CONFIGS = sorted((Path(__file__).resolve().parent.parent / "configs").glob("*.yaml"))
+
+
+@pytest.mark.parametrize("path", CONFIGS, ids=lambda p: p.name)
+def test_every_shipped_config_loads(path):
+    cfg = load_config(path)
+    assert isinstance(cfg, Config) and cfg.env.num_tasks >= 1
+
+
+def test_shipped_configs_cover_the_issue():
+    names = {p.name for p in CONFIGS}
+    for name in ("default.yaml", "nervenet_multitask.yaml", "mlp_sharing_multitask.yaml", "mlp_aggregation_multitask.yaml",
+                 "treenet_multitask.yaml", "mlp_single.yaml", "nervenet_single.yaml"):  # fmt: skip
+        assert name in names
+
+
+def test_dotted_overrides_set_nested_values():
+    cfg = config_from_dict({}, ["ppo.lr=1e-4", "env.walkers=[Hopper]", "model.kind=mlp", "train.total_steps=2048"])
+    assert cfg.ppo.lr == pytest.approx(1e-4)
+    assert cfg.env.walkers == ["Hopper"]
+    assert cfg.model.kind == "mlp"
+    assert cfg.train.total_steps == 2048
+
+
+@pytest.mark.parametrize(
+    "data, overrides, key",
+    [
+        ({"ppo": {"learning_rate": 1e-3}}, [], "ppo.learning_rate"),  # unknown key
+        ({"bogus": {}}, [], "bogus"),  # unknown section
+        ({"ppo": {"lr": "fast"}}, [], "ppo.lr"),  # wrong type
+        ({"ppo": {"epochs": 2.5}}, [], "ppo.epochs"),
+        ({"ppo": {"norm_obs": 1}}, [], "ppo.norm_obs"),
+        ({"train": {"total_steps": -5}}, [], "train.total_steps"),  # negative step count
+        ({"ppo": {"steps_per_env": 0}}, [], "ppo.steps_per_env"),
+        ({"env": {"walkers": ["Hopper", "Centaur"]}}, [], "env.walkers[1]"),  # unknown walker
+        ({"env": {"xml_files": ["/no/such/file.xml"]}}, [], "env.xml_files[0]"),
+        ({"model": {"kind": "transformer"}}, [], "model.kind"),
+        ({"model": {"hidden": "big"}}, [], "model.hidden"),
+        ({}, ["ppo.gamma=1.5"], "ppo.gamma"),
+        ({}, ["ppo.lr_schedule=cosine"], "ppo.lr_schedule"),
+        ({}, ["ppo.nope=1"], "ppo.nope"),
+        ({}, ["wandb.mode=sometimes"], "wandb.mode"),
+    ],
+)
+def test_bad_config_values_are_refused_naming_the_key(data, overrides, key):
+    with pytest.raises(ConfigError) as err:
+        config_from_dict(data, overrides)
+    assert str(err.value).startswith(key + ":"), str(err.value)
+
+
+def test_load_config_names_the_file_and_key(tmp_path):
+    path = tmp_path / "bad.yaml"
+    path.write_text(yaml.safe_dump({"train": {"total_steps": -1}}))
+    with pytest.raises(ConfigError, match=r"train\.total_steps.*bad\.yaml"):
+        load_config(path)
+
+
+def test_saved_config_loads_back_equal(tmp_path):
+    cfg = config_from_dict({}, ["ppo.lr=1e-4", "env.walkers=[Hopper, Wolf]", "model.mlp_layers=[32, 32]"])
+    save_config(cfg, tmp_path / "config.yaml")
+    assert load_config(tmp_path / "config.yaml") == cfg

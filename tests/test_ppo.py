@@ -1,0 +1,162 @@
+"""The PPO update, normalisation and reward scaling."""
+
+from pathlib import Path
+
+import gymnasium
+import pytest
+import torch
+
+from mtnerve.config import config_from_dict
+from mtnerve.models import build_model
+from mtnerve.models.base import gaussian_log_prob
+from mtnerve.morphology import Morphology
+from mtnerve.ppo import NonFiniteError, ObsNormalizer, PPOUpdater, RewardScaler, TaskBatch, ppo_loss
+from mtnerve.ppo.ppo import Minibatch
+from mtnerve.ppo.rollout import task_morphologies
+
+
+GYM_ASSETS = Path(gymnasium.__file__).parent / "envs/mujoco/assets"
+
+
+def tiny_config(*overrides: str, kind: str = "nervenet"):
+    """Two bodies, 2 envs each, 32 steps per env (one iteration = 128 env steps), wandb off."""
+    base = {
+        "model": {"kind": kind, "hidden": 16, "propagation_steps": 2, "mlp_layers": [16, 16], "value_layers": [16, 16],
+                  "output_layers": [16]},
+        "env": {"walkers": ["Hopper", "Wolf"], "envs_per_walker": 2},
+        "ppo": {"steps_per_env": 32, "epochs": 2, "minibatch_size": 64},
+        "train": {"total_steps": 512, "checkpoint_every": 1, "keep_checkpoints": 2, "progress": False, "seed": 3},
+        "wandb": {"mode": "disabled"},
+    }  # fmt: skip
+    return config_from_dict(base, list(overrides))
+
+
+@pytest.fixture
+def bodies():
+    return task_morphologies(tiny_config().env)
+
+
+def fixed_batches(policy, bodies, n=96, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    out = []
+    with torch.no_grad():
+        for i, m in enumerate(bodies):
+            obs = torch.randn(n, m.obs_dim, generator=g)
+            res = policy([obs], [i])
+            act = res.mean[0] + torch.randn(n, m.act_dim, generator=g) * res.log_std[0].exp()
+            out.append(TaskBatch(obs, act, gaussian_log_prob(res.mean[0], res.log_std[0], act), res.value[0],
+                                 torch.randn(n, generator=g), torch.randn(n, generator=g)))  # fmt: skip
+    return out
+
+
+def full_minibatch(batches):
+    tasks = list(range(len(batches)))
+    return Minibatch(tasks, [b.obs for b in batches], [b.actions for b in batches], [b.logprobs for b in batches],
+                     [b.values for b in batches], [b.advantages for b in batches], [b.returns for b in batches])  # fmt: skip
+
+
+@pytest.mark.parametrize("kind", ["nervenet", "mlp"])
+def test_one_update_on_a_fixed_batch_lowers_the_clipped_loss(kind, bodies):
+    torch.manual_seed(0)
+    cfg = tiny_config("ppo.epochs=4", kind=kind)
+    policy = build_model(cfg.model, bodies)
+    batches = fixed_batches(policy, bodies)
+    before, _ = ppo_loss(policy, full_minibatch(batches), cfg.ppo)
+    stats = PPOUpdater(policy, cfg.ppo).update(batches)
+    after, _ = ppo_loss(policy, full_minibatch(batches), cfg.ppo)
+    assert after.item() < before.item()
+    for key in ("policy_loss", "value_loss", "entropy", "approx_kl", "clipfrac", "explained_variance"):
+        assert key in stats
+    assert stats["approx_kl"] >= 0 and 0 <= stats["clipfrac"] <= 1
+
+
+def test_task_weighting_averages_each_bodys_mean_loss(bodies):
+    cfg = tiny_config("ppo.norm_adv=false")
+    policy = build_model(cfg.model, bodies)
+    batches = fixed_batches(policy, bodies)
+    batches[1] = TaskBatch(*(x[:10] for x in vars(batches[1]).values()))  # unequal sample counts
+    mb = full_minibatch(batches)
+    both, _ = ppo_loss(policy, mb, cfg.ppo)
+    singles = [ppo_loss(policy, Minibatch([i], *([getattr(mb, f)[i]] for f in
+               ("obs", "actions", "logprobs", "values", "advantages", "returns"))), cfg.ppo)[0] for i in range(2)]  # fmt: skip
+    torch.testing.assert_close(both, (singles[0] + singles[1]) / 2)
+    per_sample, _ = ppo_loss(policy, mb, tiny_config("ppo.norm_adv=false", "ppo.task_weighting=sample").ppo)
+    torch.testing.assert_close(per_sample, (96 * singles[0] + 10 * singles[1]) / 106)
+
+
+def test_non_finite_loss_stops_the_update_before_the_weights_change(bodies):
+    cfg = tiny_config()
+    policy = build_model(cfg.model, bodies)
+    batches = fixed_batches(policy, bodies)
+    batches[0].advantages[:] = float("nan")  # every minibatch, the first one included, sees a NaN
+    before = {k: v.clone() for k, v in policy.state_dict().items()}
+    with pytest.raises(NonFiniteError, match="loss"):
+        PPOUpdater(policy, cfg.ppo).update(batches)
+    for k, v in policy.state_dict().items():
+        torch.testing.assert_close(v, before[k])
+
+
+def test_obs_statistics_are_kept_per_node_type_and_feature_slot(bodies):
+    hopper, wolf = bodies
+    norm = ObsNormalizer()
+    x_h, x_w = torch.randn(50, hopper.obs_dim) * 3 + 1, torch.randn(40, wolf.obs_dim) * 2 - 1
+    norm.update([x_h, x_w], [hopper, wolf])
+    # Joint "pos": every joint's qpos entry of both bodies, pooled.
+    pos = lambda m, x: x[:, [s.start for s in m.obs_layout if m.nodes[s.node].type == "joint"]].reshape(-1)  # noqa: E731
+    pooled = torch.cat([pos(hopper, x_h), pos(wolf, x_w)]).double()
+    k = norm.keys.index(("joint", "pos"))
+    torch.testing.assert_close(norm.rms.mean[k], pooled.mean(), atol=1e-3, rtol=1e-3)
+    torch.testing.assert_close(norm.rms.var[k], pooled.var(unbiased=False), atol=1e-3, rtol=1e-3)
+    out = norm.normalize(x_h, hopper)
+    assert out.shape == x_h.shape and out.abs().max() <= 10.0
+
+
+def test_obs_statistics_transfer_to_an_unseen_body(bodies):
+    norm = ObsNormalizer()
+    norm.update([torch.randn(20, m.obs_dim) + 2 for m in bodies], bodies)
+    unseen = Morphology.from_xml(GYM_ASSETS / "walker2d_v5.xml")
+    obs = torch.randn(5, unseen.obs_dim)
+    out = norm.normalize(obs, unseen)
+    idx = norm.stat_index(unseen)
+    expected = (obs.double() - norm.rms.mean[idx]) / (norm.rms.var[idx] + 1e-8).sqrt()
+    torch.testing.assert_close(out, expected.float().clamp(-10, 10))
+
+
+def test_reward_scaling_is_per_task():
+    scaler = RewardScaler(num_tasks=2, envs_per_task=2, gamma=0.99)
+    no = torch.zeros(4, dtype=torch.bool)
+    for _ in range(300):
+        out = scaler(torch.tensor([1.0, 1.0, 100.0, 100.0]) + torch.randn(4) * 0.1, no)
+    assert out[:2].mean() == pytest.approx(out[2:].mean().item(), rel=0.05)
+
+
+def test_rollout_bootstraps_time_limit_truncations_with_the_final_observation(bodies):
+    import gymnasium as gym
+
+    from mtnerve.ppo import RolloutBuffer, TaskEnvs, collect_rollout
+
+    cfg = tiny_config("env.walkers=[Wolf]")  # Wolf does not fall within 5 steps
+    policy = build_model(cfg.model, bodies[1:])
+    make = lambda: gym.make("mtnerve/Walker-Wolf-v0", max_episode_steps=5, disable_env_checker=True)  # noqa: E731
+    task = TaskEnvs([make, make])
+    task.reset(seed=0)
+    buffer = RolloutBuffer(12, 2, [bodies[1].obs_dim], [bodies[1].act_dim])
+    times = collect_rollout(policy, [task], buffer, ObsNormalizer(), None, 12)
+    expected = torch.zeros(12, 2, dtype=torch.bool)
+    expected[[4, 9]] = True
+    assert torch.equal(buffer.truncated, expected)
+    assert not buffer.terminated.any()
+    assert (buffer.final_values[expected] != 0).all() and (buffer.final_values[~expected] == 0).all()
+    assert [(e.task, e.length) for e in times.episodes] == [(0, 5)] * 4
+
+
+def test_lr_schedules():
+    policy = torch.nn.Linear(2, 2)
+    linear = PPOUpdater(policy, tiny_config("ppo.lr=1e-3").ppo)
+    assert linear.start_iteration(0.25) == pytest.approx(7.5e-4)
+    adaptive = PPOUpdater(policy, tiny_config("ppo.lr=1e-3", "ppo.lr_schedule=kl_adaptive", "ppo.target_kl=0.01").ppo)
+    adaptive._adapt_lr(0.05)
+    assert adaptive.start_iteration(0.5) == pytest.approx(1e-3 / 1.5)
+    adaptive._adapt_lr(0.001)
+    adaptive._adapt_lr(0.001)
+    assert adaptive.lr == pytest.approx(1.5e-3)

@@ -1,0 +1,151 @@
+"""The training loop end to end: metrics, determinism, kill + resume, failure handling, CLI."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import yaml
+
+from mtnerve import cli
+from mtnerve.checkpoint import latest_checkpoint, list_checkpoints, load_checkpoint
+from mtnerve.config import config_from_dict, load_config, save_config
+from mtnerve.ppo.ppo import NonFiniteError, PPOUpdater
+from mtnerve.train import TrainingError, resume_config, train
+
+REPO = Path(__file__).resolve().parent.parent
+BATCH = 128  # env steps per iteration of tiny_config
+
+
+def tiny_config(*overrides: str, kind: str = "nervenet"):
+    """Two bodies, 2 envs each, 32 steps per env (one iteration = 128 env steps), wandb off."""
+    base = {
+        "model": {"kind": kind, "hidden": 16, "propagation_steps": 2, "mlp_layers": [16, 16], "value_layers": [16, 16],
+                  "output_layers": [16]},
+        "env": {"walkers": ["Hopper", "Wolf"], "envs_per_walker": 2},
+        "ppo": {"steps_per_env": 32, "epochs": 2, "minibatch_size": 64},
+        "train": {"total_steps": 512, "checkpoint_every": 1, "keep_checkpoints": 2, "progress": False, "seed": 3},
+        "wandb": {"mode": "disabled"},
+    }  # fmt: skip
+    return config_from_dict(base, list(overrides))
+
+
+def read_metrics(run_dir: Path) -> list[dict]:
+    return [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines()]
+
+
+def assert_continuous(rows: list[dict], total: int) -> None:
+    steps = [r["global_step"] for r in rows]
+    assert steps == list(range(BATCH, total + 1, BATCH)), steps
+    assert [r["iteration"] for r in rows] == list(range(1, len(rows) + 1))
+
+
+def test_training_writes_config_metrics_and_checkpoints(tmp_path):
+    result = train(tiny_config(), tmp_path / "run")
+    run = tmp_path / "run"
+    assert result.global_step == 512
+    assert load_config(run / "config.yaml") == tiny_config()
+    rows = read_metrics(run)
+    assert_continuous(rows, 512)
+    for key in ("return/Hopper", "length/Wolf", "policy_loss", "value_loss", "entropy", "approx_kl", "clipfrac",
+                "explained_variance", "sps", "lr", "time/env_s", "time/policy_s", "time/update_s"):  # fmt: skip
+        assert key in rows[-1]
+    assert load_checkpoint(run)["global_step"] == 512
+
+
+def test_total_steps_count_env_steps_over_all_bodies_rounded_to_whole_steps(tmp_path):
+    # 4 envs: 302 is rounded up to 76 control steps of every env = 304; the last iteration is shorter.
+    result = train(tiny_config("train.total_steps=302"), tmp_path / "run")
+    assert result.global_step == 304
+    assert [r["global_step"] for r in read_metrics(tmp_path / "run")] == [128, 256, 304]
+
+
+def test_same_seed_and_config_give_the_same_first_iteration_losses(tmp_path):
+    a = train(tiny_config(), tmp_path / "a", max_iterations=1).last_row
+    b = train(tiny_config(), tmp_path / "b", max_iterations=1).last_row
+    for key in ("policy_loss", "value_loss", "entropy", "approx_kl", "clipfrac", "explained_variance"):
+        assert a[key] == b[key], key
+    c = train(tiny_config("train.seed=4"), tmp_path / "c", max_iterations=1).last_row
+    assert c["value_loss"] != a["value_loss"]
+
+
+def test_stopped_run_resumes_to_the_requested_total_with_continuous_metrics(tmp_path):
+    run = tmp_path / "run"
+    cfg = tiny_config("train.checkpoint_every=2")
+    train(cfg, run, max_iterations=3)  # checkpoint at iteration 2, metrics row 3 is past it
+    assert load_checkpoint(run)["iteration"] == 2
+    assert len(read_metrics(run)) == 3
+    result = train(resume_config(run), run, resume=True)
+    assert result.global_step == 512
+    assert_continuous(read_metrics(run), 512)
+
+
+def test_run_killed_with_sigkill_resumes_and_ends_at_the_same_total(tmp_path):
+    run = tmp_path / "run"
+    config = tmp_path / "tiny.yaml"
+    save_config(tiny_config("train.total_steps=2560"), config)
+    env = dict(os.environ, WANDB_MODE="disabled")
+    cmd = [sys.executable, "-m", "mtnerve.cli", "train", "--config", str(config), "--run-dir", str(run)]
+    proc = subprocess.Popen(cmd, cwd=REPO, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        deadline = time.time() + 120
+        while not list_checkpoints(run) and time.time() < deadline:
+            time.sleep(0.05)
+        assert list_checkpoints(run), "no checkpoint appeared"
+        time.sleep(0.3)  # kill somewhere in the middle of a later iteration
+    finally:
+        proc.send_signal(signal.SIGKILL)
+        proc.wait()
+    assert proc.returncode == -signal.SIGKILL
+    killed_at = load_checkpoint(run)["global_step"]
+    assert killed_at < 2560, "the run finished before it was killed; make it longer"
+
+    resumed = subprocess.run([sys.executable, "-m", "mtnerve.cli", "train", "--resume", str(run)], cwd=REPO, env=env,
+                             capture_output=True, text=True, timeout=300)  # fmt: skip
+    assert resumed.returncode == 0, resumed.stderr[-2000:]
+    assert load_checkpoint(latest_checkpoint(run))["global_step"] == 2560
+    assert_continuous(read_metrics(run), 2560)
+
+
+def test_starting_over_an_existing_run_is_refused(tmp_path):
+    train(tiny_config("train.total_steps=128"), tmp_path / "run")
+    with pytest.raises(TrainingError, match="--resume"):
+        train(tiny_config("train.total_steps=128"), tmp_path / "run")
+
+
+def test_non_finite_update_stops_the_run_and_keeps_the_last_good_checkpoint(tmp_path, monkeypatch):
+    real_update = PPOUpdater.update
+    calls = {"n": 0}
+
+    def update(self, batches):
+        calls["n"] += 1
+        if calls["n"] == 3:
+            raise NonFiniteError("PPO loss is nan")
+        return real_update(self, batches)
+
+    monkeypatch.setattr(PPOUpdater, "update", update)
+    with pytest.raises(TrainingError, match=r"iteration 3.*nan.*Last good checkpoint: .*ckpt_0000002\.pt"):
+        train(tiny_config(), tmp_path / "run")
+    assert load_checkpoint(tmp_path / "run")["iteration"] == 2
+
+
+def test_cli_refuses_a_bad_config_naming_the_key(tmp_path, capsys):
+    config = tmp_path / "bad.yaml"
+    config.write_text(yaml.safe_dump({"ppo": {"lr": "fast"}}))
+    assert cli.main(["train", "--config", str(config), "--run-dir", str(tmp_path / "run")]) == 2
+    assert "ppo.lr" in capsys.readouterr().err
+    assert not (tmp_path / "run").exists()
+
+
+def test_cli_trains_with_overrides(tmp_path):
+    config = tmp_path / "tiny.yaml"
+    save_config(tiny_config(), config)
+    rc = cli.main(["train", "--config", str(config), "--run-dir", str(tmp_path / "run"), "--total-steps", "256",
+                   "--seed", "5", "ppo.lr=1e-4", "model.kind=mlp"])  # fmt: skip
+    assert rc == 0
+    cfg = load_config(tmp_path / "run" / "config.yaml")
+    assert (cfg.train.total_steps, cfg.train.seed, cfg.ppo.lr, cfg.model.kind) == (256, 5, 1e-4, "mlp")

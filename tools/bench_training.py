@@ -1,0 +1,167 @@
+"""Training throughput: multi-task NerveNet PPO (ours) against Stable-Baselines3 PPO on Walker2d-v5.
+
+Both run for the same number of env steps with the same torch thread count, rollout and updates
+counted. Prints our time breakdown (env step, policy forward, PPO update), the update's achieved
+GFLOP/s beside the machine's 1024×1024 fp32 matmul rate, a plain-list vs SyncVectorEnv stepping
+comparison, and as the last line ``sps_ratio_vs_sb3=<ours/theirs>``.
+
+    python tools/bench_training.py [--config configs/nervenet_multitask.yaml] [--steps 20480] [--threads 1]
+
+SB3 comes from the ``bench`` extra: ``pip install -e .[bench]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+os.environ.setdefault("WANDB_MODE", "disabled")
+
+import gymnasium as gym  # noqa: E402
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+from torch import nn  # noqa: E402
+
+import mtnerve  # noqa: E402, F401  (registers the environments)
+from mtnerve.config import load_config  # noqa: E402
+from mtnerve.models import build_model  # noqa: E402
+from mtnerve.ppo.rollout import TaskEnvs, make_env_fn, task_morphologies  # noqa: E402
+from mtnerve.train import train  # noqa: E402
+
+
+def matmul_gflops(threads: int, n: int = 1024, reps: int = 20) -> float:
+    """Achieved fp32 GFLOP/s of an n×n matmul (best of a few timings: the machine is shared)."""
+    torch.set_num_threads(threads)
+    a, b = torch.randn(n, n), torch.randn(n, n)
+    a @ b
+    best = float("inf")
+    for _ in range(3):
+        t = time.perf_counter()
+        for _ in range(reps):
+            a @ b
+        best = min(best, (time.perf_counter() - t) / reps)
+    return 2 * n**3 / best / 1e9
+
+
+def forward_flops_per_sample(cfg) -> float:
+    """FLOPs of one policy+value forward per sample, counted from the sizes of the layers a
+    mixed-body minibatch touches: 2·in·out per row through each Linear, 2·3h·(in+h) per row
+    through each GRUCell (elementwise work left out)."""
+    bodies = task_morphologies(cfg.env, body_nodes=cfg.model.body_nodes)
+    policy = build_model(cfg.model, bodies)
+    total = [0.0]
+
+    def hook(module, inputs, _output):
+        rows = inputs[0].reshape(-1, inputs[0].shape[-1]).shape[0]
+        if isinstance(module, nn.Linear):
+            total[0] += 2.0 * rows * module.in_features * module.out_features
+        elif isinstance(module, nn.GRUCell):
+            total[0] += 2.0 * rows * 3 * module.hidden_size * (module.input_size + module.hidden_size)
+
+    handles = [m.register_forward_hook(hook) for m in policy.modules() if isinstance(m, (nn.Linear, nn.GRUCell))]
+    k = 64  # samples per body
+    with torch.no_grad():
+        policy([torch.randn(k, m.obs_dim) for m in bodies], list(range(len(bodies))), with_value=True)
+    for h in handles:
+        h.remove()
+    return total[0] / (k * len(bodies))
+
+
+def bench_sb3(steps: int, threads: int) -> float:
+    from stable_baselines3 import PPO
+    from stable_baselines3.common.env_util import make_vec_env
+
+    torch.set_num_threads(threads)
+    env = make_vec_env("Walker2d-v5", n_envs=8, seed=0)
+    model = PPO("MlpPolicy", env, n_steps=256, n_epochs=10, batch_size=64, device="cpu", seed=0, verbose=0)
+    t = time.perf_counter()
+    model.learn(total_timesteps=steps)
+    elapsed = time.perf_counter() - t
+    env.close()
+    return model.num_timesteps / elapsed
+
+
+def bench_vector_env(steps: int = 2000) -> tuple[float, float]:
+    """Env steps/s of 2 Walker-Hopper envs: our plain list with manual reset vs SyncVectorEnv (same-step autoreset)."""
+    from mtnerve.config import EnvConfig
+
+    env_cfg = EnvConfig(walkers=["Hopper"], envs_per_walker=2)
+    fn = make_env_fn(env_cfg, 0)
+    plain = TaskEnvs([fn, fn])
+    plain.reset(seed=0)
+    rng = np.random.default_rng(0)
+    acts = rng.uniform(-1, 1, (steps, 2, 3)).astype(np.float32)
+    t = time.perf_counter()
+    for a in acts:
+        plain.step(a, 0)
+    plain_sps = 2 * steps / (time.perf_counter() - t)
+    vec = gym.vector.SyncVectorEnv([fn, fn], autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
+    vec.reset(seed=0)
+    t = time.perf_counter()
+    for a in acts:
+        vec.step(a)
+    vec_sps = 2 * steps / (time.perf_counter() - t)
+    plain.close(), vec.close()
+    return plain_sps, vec_sps
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--config", default="configs/nervenet_multitask.yaml")
+    parser.add_argument("--steps", type=int, default=20480, help="env steps for each side (>= 20k)")
+    parser.add_argument("--threads", type=int, default=None, help="torch threads for both (default: the config's)")
+    args = parser.parse_args()
+
+    overrides = [f"train.total_steps={args.steps}", "train.progress=false", "wandb.mode=disabled",
+                 "train.checkpoint_every=1000000"]  # fmt: skip
+    if args.threads is not None:
+        overrides.append(f"train.torch_threads={args.threads}")
+    cfg = load_config(args.config, overrides)
+    threads = cfg.train.torch_threads
+    print(f"machine: {os.cpu_count()} cpus, torch {torch.__version__}, {threads} torch thread(s)")
+    print(f"config: {args.config}  model={cfg.model.kind}  bodies={cfg.env.walkers + cfg.env.xml_files}  "
+          f"envs={cfg.env.num_envs}  batch={cfg.batch_steps}  epochs={cfg.ppo.epochs}  minibatch={cfg.ppo.minibatch_size}")  # fmt: skip
+
+    plain_sps, vec_sps = bench_vector_env()
+    print(f"env stepping (2 Walker-Hopper envs): plain list {plain_sps:.0f} steps/s, SyncVectorEnv {vec_sps:.0f} steps/s")
+
+    mm = matmul_gflops(threads)
+    flops = forward_flops_per_sample(cfg)
+
+    torch.set_num_threads(threads)
+    with tempfile.TemporaryDirectory() as tmp:
+        result = train(cfg, Path(tmp) / "run")
+        rows = [json.loads(line) for line in (Path(tmp) / "run" / "metrics.jsonl").read_text().splitlines()]
+    wall = rows[-1]["time/total_s"]
+    ours = result.global_step / wall
+    env_s = sum(r["time/env_s"] for r in rows)
+    pol_s = sum(r["time/policy_s"] for r in rows)
+    upd_s = sum(r["time/update_s"] for r in rows)
+    # Samples passed through forward+backward in the update (epochs may stop early on KL).
+    steps_of = np.diff([0] + [r["global_step"] for r in rows])
+    update_samples = int(sum(r["epochs"] * k for r, k in zip(rows, steps_of)))
+    update_gflops = 3 * flops * update_samples / upd_s / 1e9
+
+    theirs = bench_sb3(args.steps, threads)
+
+    print(f"ours  ({cfg.model.kind}, {len(cfg.env.walkers) + len(cfg.env.xml_files)} bodies): "
+          f"{result.global_step} env steps in {wall:.1f} s = {ours:.0f} steps/s")  # fmt: skip
+    other = wall - env_s - pol_s - upd_s
+    print(f"  breakdown: env step {env_s:.1f} s ({env_s / wall:.0%}), policy forward {pol_s:.1f} s ({pol_s / wall:.0%}), "
+          f"PPO update {upd_s:.1f} s ({upd_s / wall:.0%}), other {other:.1f} s")  # fmt: skip
+    print(f"  env-only rate {result.global_step / env_s:.0f} steps/s; forward {pol_s / (result.global_step / cfg.env.num_envs) * 1e3:.2f} ms "
+          f"per control step ({cfg.env.num_envs} envs)")  # fmt: skip
+    print(f"  update: {flops / 1e6:.2f} MFLOP per sample forward (x3 fwd+bwd), {update_samples} sample passes, "
+          f"{update_gflops:.1f} GFLOP/s achieved vs {mm:.1f} GFLOP/s for a 1024x1024 fp32 matmul ({update_gflops / mm:.0%})")  # fmt: skip
+    print(f"sb3   (PPO MlpPolicy, Walker2d-v5, 8 envs, n_steps 256, 10 epochs, batch 64): {theirs:.0f} steps/s")
+    print(f"sps_ratio_vs_sb3={ours / theirs:.2f}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
