@@ -15,4 +15,15 @@ from mtnerve.walkers import WALKER_SPECS, WALKERS
 register_envs()
 
 __version__ = "0.1.0"
-__all__ = ["Morphology", "MorphologyError", "WalkerEnv", "WALKERS", "WALKER_SPECS", "env_id", "GENERIC_ENV_ID"]
+
+
+def __getattr__(name: str):
+    # load_policy pulls in torch and the models; keep `import mtnerve` (env registration) light.
+    if name == "load_policy":
+        from mtnerve.inference import load_policy
+
+        return load_policy
+    raise AttributeError(f"module 'mtnerve' has no attribute {name!r}")
+
+
+__all__ = ["load_policy", "Morphology", "MorphologyError", "WalkerEnv", "WALKERS", "WALKER_SPECS", "env_id", "GENERIC_ENV_ID"]

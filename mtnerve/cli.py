@@ -2,6 +2,8 @@
 
     mtnerve train --config configs/default.yaml [--run-dir DIR] [--total-steps N] [--seed S] [key=value ...]
     mtnerve train --resume DIR [key=value ...]
+    mtnerve train --config F --init-from CKPT   (fine-tune from another run's weights)
+    mtnerve eval --checkpoint C (--env ID | --xml PATH) [--episodes N] [--seed S] [--mass-scale X] [--strength-scale Y]
 """
 
 from __future__ import annotations
@@ -28,6 +30,12 @@ def _add_train(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--run-dir", type=Path, help="where the run writes config.yaml, metrics.jsonl and checkpoints/")
     p.add_argument("--total-steps", type=int, help="env steps summed over all bodies (= train.total_steps=N)")
     p.add_argument("--seed", type=int, help="= train.seed=S")
+    p.add_argument(
+        "--init-from",
+        type=Path,
+        metavar="CKPT",
+        help="start the policy and observation statistics from a checkpoint (file or run dir); bodies may differ",
+    )
     p.add_argument("overrides", nargs="*", metavar="key=value", help="dotted config overrides, e.g. ppo.lr=1e-4")
     p.set_defaults(func=_run_train)
 
@@ -52,7 +60,7 @@ def _run_train(args: argparse.Namespace) -> int:
             cfg = load_config(args.config, overrides)
             run_dir = args.run_dir or RUNS_DIR / f"{args.config.stem}-{time.strftime('%Y%m%d-%H%M%S')}"
         print(f"run dir: {run_dir}", file=sys.stderr)
-        result = train(cfg, run_dir, resume=args.resume is not None)
+        result = train(cfg, run_dir, resume=args.resume is not None, init_from=args.init_from)
     except (ConfigError, CheckpointError, TrainingError) as exc:
         print(f"mtnerve train: error: {exc}", file=sys.stderr)
         return 2 if isinstance(exc, ConfigError) else 1
@@ -60,10 +68,23 @@ def _run_train(args: argparse.Namespace) -> int:
     return 0
 
 
+def _add_eval(sub: argparse._SubParsersAction) -> None:
+    from mtnerve.evaluate import add_eval_arguments, run_eval
+
+    p = sub.add_parser(
+        "eval",
+        help="evaluate a checkpoint on a walker or any MJCF body",
+        description="Run episodes of a checkpoint's policy; print mean ± std return, episode length and distance.",
+    )
+    add_eval_arguments(p)
+    p.set_defaults(func=run_eval)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="mtnerve", description="One shared graph policy for many robot bodies.")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     _add_train(sub)
+    _add_eval(sub)
     return parser
 
 

@@ -15,6 +15,7 @@ import math
 import os
 import random
 import secrets
+import sys
 import time
 from collections import deque
 from dataclasses import dataclass, field
@@ -115,12 +116,23 @@ def _wandb_run(cfg: Config, run_dir: Path):
 
 
 # ---------------------------------------------------------------------- the loop
-def train(cfg: Config, run_dir: str | Path, *, resume: bool = False, max_iterations: int | None = None) -> TrainResult:
+def train(
+    cfg: Config,
+    run_dir: str | Path,
+    *,
+    resume: bool = False,
+    max_iterations: int | None = None,
+    init_from: str | Path | None = None,
+) -> TrainResult:
     """Train (or, with ``resume``, continue) the run in ``run_dir``.
 
     ``max_iterations`` stops after that many iterations of this call (for tests and smoke runs);
-    a stopped run continues with ``resume=True``.
+    a stopped run continues with ``resume=True``. ``init_from`` starts a new run from the weights
+    (and observation statistics) of another run's checkpoint whose names and shapes match — the
+    shared propagation and output weights of a graph model carry over to new bodies (fine-tuning).
     """
+    if resume and init_from is not None:
+        raise TrainingError("--init-from starts a new run; a resumed run already has its weights")
     run_dir = Path(run_dir)
     torch.set_num_threads(cfg.train.torch_threads)
     ckpt = None
@@ -171,8 +183,17 @@ def train(cfg: Config, run_dir: str | Path, *, resume: bool = False, max_iterati
             w.extend(saved), lw.extend(saved_len)
         iteration, global_step = int(ckpt["iteration"]), int(ckpt["global_step"])
         metrics.truncate_after(global_step)
-    elif metrics.path.exists():
-        metrics.path.unlink()
+    else:
+        if metrics.path.exists():
+            metrics.path.unlink()
+        if init_from is not None:
+            from mtnerve.inference import init_from_checkpoint
+
+            report = init_from_checkpoint(policy, init_from, obs_norm)
+            print(
+                f"initialised from {report.path}: {len(report.loaded)} tensors copied, fresh: {report.skipped}",
+                file=sys.stderr,
+            )
 
     def checkpoint() -> Path:
         state = {

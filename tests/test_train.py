@@ -149,3 +149,30 @@ def test_cli_trains_with_overrides(tmp_path):
     assert rc == 0
     cfg = load_config(tmp_path / "run" / "config.yaml")
     assert (cfg.train.total_steps, cfg.train.seed, cfg.ppo.lr, cfg.model.kind) == (256, 5, 1e-4, "mlp")
+
+
+def test_init_from_starts_a_run_on_other_bodies_from_a_checkpoints_shared_weights(tmp_path, capsys):
+    import torch
+
+    train(tiny_config(), tmp_path / "source")
+    source = load_checkpoint(tmp_path / "source")["policy"]
+    # A new body, and an lr so small the weights cannot move: what the run ends with is what it started from.
+    config = tmp_path / "ostrich.yaml"
+    save_config(tiny_config("env.walkers=[Ostrich]", "ppo.lr=1e-12", "ppo.lr_schedule=constant"), config)
+    for run, extra in (("tuned", ["--init-from", str(tmp_path / "source")]), ("fresh", [])):
+        rc = cli.main(["train", "--config", str(config), "--run-dir", str(tmp_path / run), "--total-steps", "64", *extra])
+        assert rc == 0
+    assert "initialised from" in capsys.readouterr().err
+    tuned = load_checkpoint(tmp_path / "tuned")["policy"]
+    fresh = load_checkpoint(tmp_path / "fresh")["policy"]
+    shared = [k for k in source if not k.startswith(("value_mlps", "log_std_task"))]
+    assert shared and all(k in tuned for k in shared)
+    for k in shared:
+        torch.testing.assert_close(tuned[k], source[k], rtol=0, atol=1e-6)
+    assert any(not torch.allclose(fresh[k], source[k]) for k in shared)
+
+
+def test_init_from_together_with_resume_is_refused(tmp_path):
+    train(tiny_config(), tmp_path / "run", max_iterations=1)
+    with pytest.raises(TrainingError, match="--init-from starts a new run"):
+        train(tiny_config(), tmp_path / "run", resume=True, init_from=tmp_path / "run")
