@@ -22,4 +22,5 @@ train:
   total_steps: 150000
   seed: 0
   torch_threads: 1
+  precision: float32  # bfloat16 runs the propagation matmuls in bf16 (faster update; see mtnerve/config.py)
   checkpoint_every: 5

@@ -32,7 +32,9 @@ class PPOConfig:
 
     steps_per_env: control steps each environment collects per iteration; the batch is
         ``steps_per_env × envs_per_walker × number of bodies`` samples.
-    minibatch_size: samples per gradient step; minibatches mix bodies and time steps.
+    minibatch_size: samples per gradient step; minibatches mix bodies and time steps, with the same
+        number of samples of every body when the bodies have equal sample counts and the size is a
+        multiple of the number of bodies (otherwise a random mix).
     lr_schedule: "linear" (anneal to 0 over the run), "kl_adaptive" (NerveNet: ÷1.5 when the
         iteration's KL > 2·target_kl, ×1.5 when < target_kl/2, within [lr_min, lr_max]) or "constant".
     kl_early_stop: stop an iteration's epochs once the approximate KL exceeds 1.5·target_kl.
@@ -100,6 +102,10 @@ class TrainConfig:
     keep_checkpoints: how many of the newest checkpoints stay on disk.
     torch_threads: ``torch.set_num_threads``; 1 is fastest for these small networks on 2 cores.
     progress: show a tqdm progress bar.
+    precision: "float32" or "bfloat16", the dtype of the graph models' propagation matmuls in the
+        rollout and the update (weights, states, log-probs, losses and Adam stay float32). bfloat16
+        pays on CPUs with AMX / AVX512-BF16; it needs a nervenet/treenet model with the default
+        message (``mlp``, no ``message_layers``) and update (``gru``).
     """
 
     total_steps: int = 1_000_000
@@ -108,6 +114,7 @@ class TrainConfig:
     checkpoint_every: int = 10
     keep_checkpoints: int = 3
     progress: bool = True
+    precision: str = "float32"
 
 
 @dataclass
@@ -245,6 +252,12 @@ def _check_values(cfg: Config) -> None:
     need(t.checkpoint_every > 0, "train.checkpoint_every", f"must be positive, got {t.checkpoint_every}")
     need(t.keep_checkpoints > 0, "train.keep_checkpoints", f"must be positive, got {t.keep_checkpoints}")
     need(t.seed >= 0, "train.seed", f"must be non-negative, got {t.seed}")
+    choice(t.precision, ("float32", "bfloat16"), "train.precision")
+    if t.precision == "bfloat16":
+        need(m.kind in ("nervenet", "treenet") and m.message == "mlp" and not m.message_layers and m.update == "gru",
+             "train.precision", "bfloat16 needs model.kind nervenet/treenet with message 'mlp', no message_layers "
+             f"and update 'gru' (got kind {m.kind!r}, message {m.message!r}, message_layers {m.message_layers}, "
+             f"update {m.update!r})")  # fmt: skip
     if cfg.wandb.mode is not None:
         choice(cfg.wandb.mode, ("online", "offline", "disabled"), "wandb.mode")
 

@@ -156,6 +156,8 @@ def train(
     tasks = [TaskEnvs([make_env_fn(cfg.env, i, cfg.model.body_nodes)] * n) for i in range(len(names))]
     morphs = [t.morphology for t in tasks]
     policy = build_model(cfg.model, morphs)
+    if cfg.train.precision != "float32":
+        policy.set_precision(cfg.train.precision)  # the config check allows this only for graph models
     updater = PPOUpdater(policy, cfg.ppo)
     obs_norm = ObsNormalizer(clip=cfg.ppo.obs_clip) if cfg.ppo.norm_obs else None
     reward_scaler = RewardScaler(len(tasks), n, cfg.ppo.gamma, cfg.ppo.reward_clip) if cfg.ppo.norm_reward else None

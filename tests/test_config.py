@@ -49,6 +49,9 @@ def test_dotted_overrides_set_nested_values():
         ({}, ["ppo.lr_schedule=cosine"], "ppo.lr_schedule"),
         ({}, ["ppo.nope=1"], "ppo.nope"),
         ({}, ["wandb.mode=sometimes"], "wandb.mode"),
+        ({}, ["train.precision=float16"], "train.precision"),
+        ({"model": {"kind": "mlp"}}, ["train.precision=bfloat16"], "train.precision"),  # graph models only
+        ({}, ["train.precision=bfloat16", "model.message=attention"], "train.precision"),
     ],
 )
 def test_bad_config_values_are_refused_naming_the_key(data, overrides, key):

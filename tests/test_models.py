@@ -306,3 +306,44 @@ def test_forward_on_a_pyg_batch_equals_the_cached_forward(name, train_bodies):
         b = model.forward_heterodata(data, obs, [0, 1, 2])
     for x, y in zip(a.mean + a.value, b.mean + b.value):
         torch.testing.assert_close(x, y, rtol=0, atol=TOL)
+
+
+# ---------------------------------------------------------------------- bfloat16 matmuls
+BF16_TOL = 3e-2  # bfloat16 keeps 8 mantissa bits (relative rounding 2⁻⁹ ≈ 0.2% per matmul input), over 4 steps
+
+
+@pytest.mark.parametrize("name", ["nervenet", "treenet", "value_gnn"])
+def test_bfloat16_forward_is_close_to_float32_forward(name, train_bodies):
+    model, bodies = make(name, train_bodies)
+    obs = random_obs(bodies, [8, 8, 8])
+    gb = model.cache.get([(m, 8) for m in bodies])
+    x = gb.node_features(obs)
+    with torch.no_grad():
+        ref, ref_out = model.policy_net(gb, x), model(obs, [0, 1, 2])
+        model.set_precision("bfloat16")
+        low, low_out = model.policy_net(gb, x), model(obs, [0, 1, 2])
+    for t in ref:  # final node states, in (-1, 1)
+        assert low[t].dtype == torch.float32
+        torch.testing.assert_close(low[t], ref[t], rtol=0, atol=BF16_TOL)
+        assert (low[t] - ref[t]).abs().mean() < BF16_TOL / 10
+    for a, b in zip(ref_out.mean + ref_out.value, low_out.mean + low_out.value):
+        assert b.dtype == torch.float32
+        torch.testing.assert_close(b, a, rtol=0, atol=BF16_TOL)
+
+
+def test_bfloat16_is_refused_for_a_network_without_the_fused_path(train_bodies):
+    model, _ = make("attention", train_bodies)
+    with pytest.raises(ValueError, match="bfloat16"):
+        model.set_precision("bfloat16")
+
+
+def test_forward_under_an_outer_bfloat16_autocast_returns_float32(train_bodies):
+    model, bodies = make("nervenet", train_bodies)
+    obs = random_obs(bodies, [3, 3, 3])
+    with torch.no_grad():
+        ref = model(obs, [0, 1, 2])
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            out = model(obs, [0, 1, 2])
+    for a, b in zip(ref.mean + ref.value, out.mean + out.value):
+        assert b.dtype == torch.float32
+        torch.testing.assert_close(b, a, rtol=0, atol=BF16_TOL)

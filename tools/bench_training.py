@@ -25,7 +25,6 @@ os.environ.setdefault("WANDB_MODE", "disabled")
 import gymnasium as gym  # noqa: E402
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
-from torch import nn  # noqa: E402
 
 import mtnerve  # noqa: E402, F401  (registers the environments)
 from mtnerve.config import load_config  # noqa: E402
@@ -34,10 +33,10 @@ from mtnerve.ppo.rollout import TaskEnvs, make_env_fn, task_morphologies  # noqa
 from mtnerve.train import train  # noqa: E402
 
 
-def matmul_gflops(threads: int, n: int = 1024, reps: int = 20) -> float:
-    """Achieved fp32 GFLOP/s of an n×n matmul (best of a few timings: the machine is shared)."""
+def matmul_gflops(threads: int, n: int = 1024, reps: int = 20, dtype: torch.dtype = torch.float32) -> float:
+    """Achieved GFLOP/s of an n×n matmul in ``dtype`` (best of a few timings: the machine is shared)."""
     torch.set_num_threads(threads)
-    a, b = torch.randn(n, n), torch.randn(n, n)
+    a, b = torch.randn(n, n, dtype=dtype), torch.randn(n, n, dtype=dtype)
     a @ b
     best = float("inf")
     for _ in range(3):
@@ -49,27 +48,16 @@ def matmul_gflops(threads: int, n: int = 1024, reps: int = 20) -> float:
 
 
 def forward_flops_per_sample(cfg) -> float:
-    """FLOPs of one policy+value forward per sample, counted from the sizes of the layers a
-    mixed-body minibatch touches: 2·in·out per row through each Linear, 2·3h·(in+h) per row
-    through each GRUCell (elementwise work left out)."""
+    """Matmul FLOPs of one policy+value forward per sample of a minibatch of 64 samples per body,
+    counted by ``torch.utils.flop_counter`` (2·m·n·k per matmul; elementwise work left out)."""
+    from torch.utils.flop_counter import FlopCounterMode
+
     bodies = task_morphologies(cfg.env, body_nodes=cfg.model.body_nodes)
     policy = build_model(cfg.model, bodies)
-    total = [0.0]
-
-    def hook(module, inputs, _output):
-        rows = inputs[0].reshape(-1, inputs[0].shape[-1]).shape[0]
-        if isinstance(module, nn.Linear):
-            total[0] += 2.0 * rows * module.in_features * module.out_features
-        elif isinstance(module, nn.GRUCell):
-            total[0] += 2.0 * rows * 3 * module.hidden_size * (module.input_size + module.hidden_size)
-
-    handles = [m.register_forward_hook(hook) for m in policy.modules() if isinstance(m, (nn.Linear, nn.GRUCell))]
     k = 64  # samples per body
-    with torch.no_grad():
+    with torch.no_grad(), FlopCounterMode(display=False) as counter:
         policy([torch.randn(k, m.obs_dim) for m in bodies], list(range(len(bodies))), with_value=True)
-    for h in handles:
-        h.remove()
-    return total[0] / (k * len(bodies))
+    return counter.get_total_flops() / (k * len(bodies))
 
 
 def bench_sb3(steps: int, threads: int) -> float:
@@ -123,7 +111,8 @@ def main() -> int:
         overrides.append(f"train.torch_threads={args.threads}")
     cfg = load_config(args.config, overrides)
     threads = cfg.train.torch_threads
-    print(f"machine: {os.cpu_count()} cpus, torch {torch.__version__}, {threads} torch thread(s)")
+    print(f"machine: {os.cpu_count()} cpus, torch {torch.__version__}, {threads} torch thread(s), "
+          f"precision {cfg.train.precision}")  # fmt: skip
     print(f"config: {args.config}  model={cfg.model.kind}  bodies={cfg.env.walkers + cfg.env.xml_files}  "
           f"envs={cfg.env.num_envs}  batch={cfg.batch_steps}  epochs={cfg.ppo.epochs}  minibatch={cfg.ppo.minibatch_size}")  # fmt: skip
 
@@ -131,6 +120,7 @@ def main() -> int:
     print(f"env stepping (2 Walker-Hopper envs): plain list {plain_sps:.0f} steps/s, SyncVectorEnv {vec_sps:.0f} steps/s")
 
     mm = matmul_gflops(threads)
+    mm_bf16 = matmul_gflops(threads, dtype=torch.bfloat16)
     flops = forward_flops_per_sample(cfg)
 
     torch.set_num_threads(threads)
@@ -157,7 +147,8 @@ def main() -> int:
     print(f"  env-only rate {result.global_step / env_s:.0f} steps/s; forward {pol_s / (result.global_step / cfg.env.num_envs) * 1e3:.2f} ms "
           f"per control step ({cfg.env.num_envs} envs)")  # fmt: skip
     print(f"  update: {flops / 1e6:.2f} MFLOP per sample forward (x3 fwd+bwd), {update_samples} sample passes, "
-          f"{update_gflops:.1f} GFLOP/s achieved vs {mm:.1f} GFLOP/s for a 1024x1024 fp32 matmul ({update_gflops / mm:.0%})")  # fmt: skip
+          f"{update_gflops:.1f} GFLOP/s achieved vs a 1024x1024 matmul at {mm:.1f} GFLOP/s fp32 ({update_gflops / mm:.0%}), "
+          f"{mm_bf16:.1f} GFLOP/s bf16 ({update_gflops / mm_bf16:.0%})")  # fmt: skip
     print(f"sb3   (PPO MlpPolicy, Walker2d-v5, 8 envs, n_steps 256, 10 epochs, batch 64): {theirs:.0f} steps/s")
     print(f"sps_ratio_vs_sb3={ours / theirs:.2f}")
     return 0

@@ -378,9 +378,11 @@ class GraphBatch:
 class GraphBatchCache:
     """Recently used :class:`GraphBatch` structures per key ``((morphology, k), ...)`` (LRU).
 
-    Rollouts reuse one key every step; PPO minibatches have new group sizes each time and are built
-    by offset arithmetic (about a millisecond for 2048 samples of the five walkers), so the cache is
-    bounded (a 2048-sample structure with its plans holds about 2 MB).
+    Rollouts reuse one key every step, and so do PPO minibatches when they are stratified (the same
+    number of samples of every body, see :func:`mtnerve.ppo.ppo.minibatch_indices`); randomly mixed
+    minibatches have new group sizes each time and are built by offset arithmetic (about a millisecond
+    for 2048 samples of the five walkers), so the cache is bounded (a 2048-sample structure with its
+    plans holds about 2 MB).
     """
 
     def __init__(self, graph: str = "tree", max_size: int = 16) -> None:

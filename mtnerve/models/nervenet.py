@@ -43,6 +43,7 @@ OUTPUTS = ("shared", "per_stem")
 LOG_STDS = ("shared", "per_stem")
 VALUES = ("mlp", "gnn", "shared")
 READOUTS = ("root", "pool")
+PRECISIONS = ("float32", "bfloat16")
 
 
 def _key(et: EdgeType) -> str:
@@ -127,6 +128,7 @@ class GraphNetwork(nn.Module):
         # Outgoing edge types of each source type, in a fixed order: row j of a source's message block.
         self.out_edges = {t: [et for et in self.edge_types if et[0] == t] for t in self.node_types}
         self.fused = cfg.message == "mlp" and not cfg.message_layers
+        self.matmul_dtype: torch.dtype | None = None  # None: float32 (see NerveNet.set_precision)
 
         self.input = nn.ModuleDict(
             {t: mlp(len(NODE_FEATURES[t]), cfg.input_layers, d, out_activation=True) for t in self.node_types}
@@ -199,7 +201,9 @@ class GraphNetwork(nn.Module):
     # ------------------------------------------------------------------ forward
     def forward(self, gb: GraphBatch, x: dict[str, Tensor]) -> dict[str, Tensor]:
         """x ``{type: (N_t, F_t)}`` → final states ``{type: (N_t, d)}`` of the ``outputs`` types."""
-        h = {t: self.input[t](x[t]) for t in self.node_types}
+        h = {t: self.input[t](x[t]).float() for t in self.node_types}  # float32 even under an outer autocast
+        if self.fused and self.update_kind == "gru":
+            return self._forward_fused_gru(gb, h)
         for step in range(self.steps):
             dst_types = self.updated[step]
             m = self._aggregate(h, dst_types, self._plan(gb, dst_types))
@@ -208,6 +212,48 @@ class GraphNetwork(nn.Module):
             else:
                 new = {t: self.update[t](torch.cat([m[t], h[t]], dim=-1)) for t in dst_types}
             h = new  # types not updated at this step are never read again
+        return h
+
+    def _forward_fused_gru(self, gb: GraphBatch, h: dict[str, Tensor]) -> dict[str, Tensor]:
+        """The default network (one-Linear messages, GRU updates) with the GRU written out: the
+        gates of ``nn.GRUCell``, with its parameters, in 5 elementwise ops (``nn.GRUCell`` is a
+        longer chain of unfused ops on CPU). Every weight is cast once per forward, not per step.
+
+        Matmuls run in ``self.matmul_dtype`` (bfloat16 on CPUs with AMX/AVX512-BF16: 3-4x the fp32
+        rate at these sizes); their outputs are cast back to float32 before any elementwise op,
+        because those are slower in bfloat16 on CPU (tanh about 5x), so states and gates stay float32.
+
+        Not fused: the message Linear and the GRU's ``W_hh`` both read ``h_t``, but one
+        ``(2304, 64) @ (64, 384)`` fp32 matmul took as long as two ``(64, 192)`` ones (1.11 vs 2 × 0.55 ms
+        on the 2-core dev machine), and the backward of slicing its output wrote a zero-filled full-size gradient
+        per slice, which made the fused version slower overall."""
+        d = self.d
+        lowp = self.matmul_dtype
+
+        def cast(w: Tensor) -> Tensor:
+            return w if lowp is None else w.to(lowp)
+
+        msg = {t: (cast(self.message[t][0].weight), cast(self.message[t][0].bias)) for t in self.message}
+        cells = {t: (cast(c.weight_ih), cast(c.bias_ih), cast(c.weight_hh), cast(c.bias_hh)) for t, c in self.update.items()}
+
+        def linear(x: Tensor, w: Tensor, b: Tensor) -> Tensor:
+            """``(N, i) → (N, o)`` float32, computed in ``lowp``."""
+            return nn.functional.linear(x if lowp is None else x.to(lowp), w, b).float()
+
+        for step in range(self.steps):
+            dst_types = self.updated[step]
+            plan = self._plan(gb, dst_types)
+            blocks = {t: torch.tanh(linear(h[t], *msg[t])).reshape(-1, d) for t in plan["by_source"]}
+            m = self._sum_messages(blocks, dst_types, plan, h)
+            new = {}
+            for t in dst_types:
+                w_ih, b_ih, w_hh, b_hh = cells[t]
+                gi_rz, gi_n = linear(m[t], w_ih, b_ih).split([2 * d, d], dim=1)
+                gh_rz, gh_n = linear(h[t], w_hh, b_hh).split([2 * d, d], dim=1)
+                r, z = torch.sigmoid_(gi_rz + gh_rz).chunk(2, dim=1)
+                n = torch.tanh_(torch.addcmul(gi_n, r, gh_n))
+                new[t] = torch.lerp(n, h[t], z)  # (1 - z) n + z h, as nn.GRUCell
+            h = new
         return h
 
     def _message_block(self, h: dict[str, Tensor], t: str) -> Tensor:
@@ -242,10 +288,19 @@ class GraphNetwork(nn.Module):
                 )
                 out[d] = out[d] + red
             return out
-        ref = next(iter(blocks.values()))
-        total = torch.zeros(plan["n_all"], self.d, dtype=ref.dtype, device=ref.device)
+        return self._sum_messages(blocks, dst_types, plan, h)
+
+    def _sum_messages(
+        self, blocks: dict[str, Tensor], dst_types: tuple[str, ...], plan: dict, h: dict[str, Tensor]
+    ) -> dict[str, Tensor]:
+        """Mean/sum aggregation of the message blocks into ``{type: (N_t, d)}`` for ``dst_types``."""
+        if not plan["edges"]:
+            return {t: torch.zeros_like(h[t]) for t in dst_types}
+        # One dtype for the table (under an outer autocast the blocks may be bfloat16, the weights are float32).
+        dtype = torch.promote_types(next(iter(blocks.values())).dtype, torch.float32)
+        total = torch.zeros(plan["n_all"], self.d, dtype=dtype, device=h[dst_types[0]].device)
         for t, (src, dst, w) in plan["by_source"].items():
-            total.index_add_(0, dst, blocks[t].index_select(0, src) * w)
+            total.index_add_(0, dst, blocks[t].index_select(0, src).to(dtype) * w)
         return dict(zip(dst_types, total.split(plan["sizes"])))
 
 
@@ -325,6 +380,18 @@ class NerveNet(Policy):
     def _edge_types(self, node_types: Sequence[str]) -> tuple[EdgeType, ...]:
         return self._graph_morphology(self.morphologies[0]).edge_types
 
+    def set_precision(self, precision: str) -> None:
+        """``"float32"`` or ``"bfloat16"``: the dtype of the propagation matmuls (weights and states
+        stay float32; see :meth:`GraphNetwork._forward_fused_gru`). bfloat16 needs the default network
+        (``message="mlp"`` without ``message_layers``, ``update="gru"``)."""
+        if precision not in PRECISIONS:
+            raise ValueError(f"precision must be one of {PRECISIONS}, got {precision!r}")
+        nets = [n for n in (self.policy_net, getattr(self, "value_net", None)) if n is not None]
+        if precision == "bfloat16" and not all(n.fused and n.update_kind == "gru" for n in nets):
+            raise ValueError("precision 'bfloat16' needs model.message='mlp' without message_layers and model.update='gru'")
+        for n in nets:
+            n.matmul_dtype = torch.bfloat16 if precision == "bfloat16" else None
+
     # ------------------------------------------------------------------ bodies
     def _graph_morphology(self, m: Morphology) -> Morphology:
         """``m`` itself, or the same body re-read with the configured ``body_nodes`` (same obs layout)."""
@@ -397,16 +464,18 @@ class NerveNet(Policy):
 
     def _forward_graph(self, gb, x, obs, resolved, gmorphs, with_value: bool) -> PolicyOutput:
         h = self.policy_net(gb, x)
-        mean = gb.split_actions(self._actions(gb, h["joint"]))
+        mean = gb.split_actions(self._actions(gb, h["joint"]).float())
         log_std = [self._body_log_std(g) for g in gmorphs]
         value = self._values(gb, x, h, obs, resolved) if with_value else None
         return PolicyOutput(mean=mean, log_std=log_std, value=value)
 
     def _values(self, gb, x, h, obs, resolved) -> list[Tensor | None]:
         if self.cfg.value == "mlp":
-            return [None if task is None else self.value_mlps[task](o).squeeze(-1) for o, (task, _) in zip(obs, resolved)]
+            return [
+                None if task is None else self.value_mlps[task](o).squeeze(-1).float() for o, (task, _) in zip(obs, resolved)
+            ]
         hv = h if self.value_net is None else self.value_net(gb, x)
-        return gb.split_graphs(self.value_readout(gb, hv))
+        return gb.split_graphs(self.value_readout(gb, hv).float())
 
 
 class TreeNet(NerveNet):

@@ -1,6 +1,7 @@
 """The PPO update of one shared policy over many bodies (Schulman et al. 2017; NerveNet's multi-task rule).
 
-Per minibatch (samples drawn from every body and every time step of the rollout)::
+Per minibatch (samples drawn from every body and every time step of the rollout; the same number
+of samples of every body when the bodies have equal sample counts, see :func:`minibatch_indices`)::
 
     Â      = (A − mean A) / (std A + 1e-8)                     advantages normalised over the minibatch
     ρ      = exp(log π(a|s) − log π_old(a|s))
@@ -40,6 +41,24 @@ class Minibatch:
     values: list[Tensor]
     advantages: list[Tensor]
     returns: list[Tensor]
+
+
+def minibatch_indices(sizes: list[int], minibatch_size: int) -> list[Tensor]:
+    """One epoch's minibatches as indices into the concatenation of the tasks' samples; every sample once.
+
+    Stratified when every task has the same number of samples ``N`` and ``minibatch_size`` is a
+    multiple of the number of tasks ``T``: each minibatch holds ``k = minibatch_size / T`` samples of
+    every task (a random partition of each task's samples; the last minibatch of an epoch takes the
+    remainder, again the same count per task). That is NerveNet's estimator — per task a gradient on
+    a minibatch of ``k``, averaged (``task_weighting="task"``) — and every minibatch has the same
+    group sizes, hence the same cached graph structure. Otherwise a random mix of all samples."""
+    T, total = len(sizes), sum(sizes)
+    if T > 1 and len(set(sizes)) == 1 and minibatch_size % T == 0:
+        n, k = sizes[0], minibatch_size // T
+        perms = torch.stack([torch.randperm(n) + i * n for i in range(T)])  # (T, n)
+        return [perms[:, s : s + k].reshape(-1) for s in range(0, n, k)]
+    perm = torch.randperm(total)
+    return list(perm.split(minibatch_size))
 
 
 def make_minibatch(batches: list[TaskBatch], idx: Tensor, offsets: Tensor) -> Minibatch:
@@ -138,17 +157,15 @@ class PPOUpdater:
         cfg = self.cfg
         sizes = torch.tensor([b.obs.shape[0] for b in batches])
         offsets = torch.cat([torch.zeros(1, dtype=torch.long), sizes.cumsum(0)])
-        total = int(offsets[-1])
         sums: dict[str, float] = {}
         steps = 0
         grad_norm = torch.tensor(0.0)
         epochs_run = 0
         for _ in range(cfg.epochs):
             epochs_run += 1
-            perm = torch.randperm(total)
             epoch_kl, epoch_mbs = 0.0, 0
-            for start in range(0, total, cfg.minibatch_size):
-                mb = make_minibatch(batches, perm[start : start + cfg.minibatch_size], offsets)
+            for idx in minibatch_indices(sizes.tolist(), cfg.minibatch_size):
+                mb = make_minibatch(batches, idx, offsets)
                 loss, parts = ppo_loss(self.policy, mb, cfg)
                 if not torch.isfinite(loss):
                     raise NonFiniteError(
