@@ -16,23 +16,15 @@ from mtnerve.checkpoint import (
     load_policy_state,
     restore_policy,
 )
-from mtnerve.config import config_from_dict
 from mtnerve.models import build_model
 from mtnerve.ppo.rollout import task_morphologies
 from mtnerve.train import train
+from helpers import tiny_config as _tiny_config
 
 
 def tiny_config(*overrides: str, kind: str = "nervenet"):
-    """Two bodies, 2 envs each, 32 steps per env (one iteration = 128 env steps), wandb off."""
-    base = {
-        "model": {"kind": kind, "hidden": 16, "propagation_steps": 2, "mlp_layers": [16, 16], "value_layers": [16, 16],
-                  "output_layers": [16]},
-        "env": {"walkers": ["Hopper", "Wolf"], "envs_per_walker": 2},
-        "ppo": {"steps_per_env": 32, "epochs": 2, "minibatch_size": 64},
-        "train": {"total_steps": 256, "checkpoint_every": 1, "keep_checkpoints": 2, "progress": False, "seed": 3},
-        "wandb": {"mode": "disabled"},
-    }  # fmt: skip
-    return config_from_dict(base, list(overrides))
+    """Two iterations of the shared tiny config (256 env steps)."""
+    return _tiny_config(*overrides, kind=kind, total_steps=256)
 
 
 @pytest.fixture(scope="module")

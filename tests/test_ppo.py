@@ -6,29 +6,18 @@ import gymnasium
 import pytest
 import torch
 
-from mtnerve.config import config_from_dict
 from mtnerve.models import build_model
 from mtnerve.models.base import gaussian_log_prob
 from mtnerve.morphology import Morphology
 from mtnerve.ppo import NonFiniteError, ObsNormalizer, PPOUpdater, RewardScaler, TaskBatch, ppo_loss
 from mtnerve.ppo.ppo import Minibatch
 from mtnerve.ppo.rollout import task_morphologies
+from helpers import tiny_config
 
 
 GYM_ASSETS = Path(gymnasium.__file__).parent / "envs/mujoco/assets"
 
 
-def tiny_config(*overrides: str, kind: str = "nervenet"):
-    """Two bodies, 2 envs each, 32 steps per env (one iteration = 128 env steps), wandb off."""
-    base = {
-        "model": {"kind": kind, "hidden": 16, "propagation_steps": 2, "mlp_layers": [16, 16], "value_layers": [16, 16],
-                  "output_layers": [16]},
-        "env": {"walkers": ["Hopper", "Wolf"], "envs_per_walker": 2},
-        "ppo": {"steps_per_env": 32, "epochs": 2, "minibatch_size": 64},
-        "train": {"total_steps": 512, "checkpoint_every": 1, "keep_checkpoints": 2, "progress": False, "seed": 3},
-        "wandb": {"mode": "disabled"},
-    }  # fmt: skip
-    return config_from_dict(base, list(overrides))
 
 
 @pytest.fixture

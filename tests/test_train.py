@@ -13,25 +13,15 @@ import yaml
 
 from mtnerve import cli
 from mtnerve.checkpoint import latest_checkpoint, list_checkpoints, load_checkpoint
-from mtnerve.config import config_from_dict, load_config, save_config
+from mtnerve.config import load_config, save_config
 from mtnerve.ppo.ppo import NonFiniteError, PPOUpdater
 from mtnerve.train import TrainingError, resume_config, train
+from helpers import tiny_config
 
 REPO = Path(__file__).resolve().parent.parent
 BATCH = 128  # env steps per iteration of tiny_config
 
 
-def tiny_config(*overrides: str, kind: str = "nervenet"):
-    """Two bodies, 2 envs each, 32 steps per env (one iteration = 128 env steps), wandb off."""
-    base = {
-        "model": {"kind": kind, "hidden": 16, "propagation_steps": 2, "mlp_layers": [16, 16], "value_layers": [16, 16],
-                  "output_layers": [16]},
-        "env": {"walkers": ["Hopper", "Wolf"], "envs_per_walker": 2},
-        "ppo": {"steps_per_env": 32, "epochs": 2, "minibatch_size": 64},
-        "train": {"total_steps": 512, "checkpoint_every": 1, "keep_checkpoints": 2, "progress": False, "seed": 3},
-        "wandb": {"mode": "disabled"},
-    }  # fmt: skip
-    return config_from_dict(base, list(overrides))
 
 
 def read_metrics(run_dir: Path) -> list[dict]:
