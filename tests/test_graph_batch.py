@@ -16,15 +16,6 @@ from mtnerve.morphology import Morphology
 ASSETS = Path(gymnasium.__file__).parent / "envs/mujoco/assets"
 
 
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    """Tiny ops with several intra-op threads stall badly when the cores are busy; restore after."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
-
-
 @pytest.fixture(scope="module")
 def bodies() -> dict[str, Morphology]:
     names = ["hopper", "walker2d_v5", "half_cheetah", "ant"]

@@ -17,15 +17,6 @@ from mtnerve.models import ModelConfig, build_model, gaussian_entropy, gaussian_
 from mtnerve.morphology import Morphology
 
 ASSETS = Path(gymnasium.__file__).parent / "envs/mujoco/assets"
-
-
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    """Tiny ops with several intra-op threads stall badly when the cores are busy; restore after."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
 TOL = 1e-5
 
 VARIANTS = {
