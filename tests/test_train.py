@@ -166,3 +166,15 @@ def test_init_from_together_with_resume_is_refused(tmp_path):
     train(tiny_config(), tmp_path / "run", max_iterations=1)
     with pytest.raises(TrainingError, match="--init-from starts a new run"):
         train(tiny_config(), tmp_path / "run", resume=True, init_from=tmp_path / "run")
+
+
+def test_cli_takes_overrides_before_and_after_options(tmp_path):
+    config = tmp_path / "tiny.yaml"
+    save_config(tiny_config(), config)
+    rc = cli.main(["train", "--config", str(config), "ppo.lr=1e-4", "--run-dir", str(tmp_path / "run"),
+                   "--total-steps", "128", "model.kind=mlp"])  # fmt: skip
+    assert rc == 0
+    cfg = load_config(tmp_path / "run" / "config.yaml")
+    assert (cfg.ppo.lr, cfg.model.kind, cfg.train.total_steps) == (1e-4, "mlp", 128)
+    with pytest.raises(SystemExit):
+        cli.main(["train", "--config", str(config), "--run-dir", str(tmp_path / "other"), "--bogus"])
