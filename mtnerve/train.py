@@ -164,6 +164,7 @@ def train(
     buffer = RolloutBuffer(T, n, [m.obs_dim for m in morphs], [m.act_dim for m in morphs])
     windows = [deque(maxlen=EPISODE_WINDOW) for _ in names]
     length_windows = [deque(maxlen=EPISODE_WINDOW) for _ in names]
+    distance_windows = [deque(maxlen=EPISODE_WINDOW) for _ in names]  # torso x travelled, metres
 
     E = len(tasks) * n
     steps_per_env_total = math.ceil(cfg.train.total_steps / E)
@@ -183,6 +184,8 @@ def train(
         set_rng_state(ckpt["rng"])
         for w, lw, saved, saved_len in zip(windows, length_windows, ckpt["episode_returns"], ckpt["episode_lengths"]):
             w.extend(saved), lw.extend(saved_len)
+        for dw, saved in zip(distance_windows, ckpt.get("episode_distances", [[] for _ in names])):
+            dw.extend(saved)
         iteration, global_step = int(ckpt["iteration"]), int(ckpt["global_step"])
         metrics.truncate_after(global_step)
     else:
@@ -210,6 +213,7 @@ def train(
             "rng": rng_state(),
             "episode_returns": [list(w) for w in windows],
             "episode_lengths": [list(w) for w in length_windows],
+            "episode_distances": [list(w) for w in distance_windows],
         }
         return save_checkpoint(state, run_dir, iteration, cfg.train.keep_checkpoints)
 
@@ -258,11 +262,13 @@ def train(
             for ep in times.episodes:
                 windows[ep.task].append(ep.ret)
                 length_windows[ep.task].append(ep.length)
+                distance_windows[ep.task].append(ep.distance)
             elapsed = time.perf_counter() - t_iter
             row = {"global_step": global_step, "iteration": iteration}
-            for name, w, lw in zip(names, windows, length_windows):
+            for name, w, lw, dw in zip(names, windows, length_windows, distance_windows):
                 row[f"return/{name}"] = float(np.mean(w)) if w else None
                 row[f"length/{name}"] = float(np.mean(lw)) if lw else None
+                row[f"distance/{name}"] = float(np.mean(dw)) if dw else None
             row["episodes"] = len(times.episodes)
             for k in ("policy_loss", "value_loss", "entropy", "approx_kl", "clipfrac", "explained_variance", "grad_norm"):
                 row[k] = _finite_or_none(stats[k])

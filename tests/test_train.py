@@ -41,7 +41,7 @@ def test_training_writes_config_metrics_and_checkpoints(tmp_path):
     assert load_config(run / "config.yaml") == tiny_config()
     rows = read_metrics(run)
     assert_continuous(rows, 512)
-    for key in ("return/Hopper", "length/Wolf", "policy_loss", "value_loss", "entropy", "approx_kl", "clipfrac",
+    for key in ("return/Hopper", "length/Wolf", "distance/Hopper", "policy_loss", "value_loss", "entropy", "approx_kl", "clipfrac",
                 "explained_variance", "sps", "lr", "time/env_s", "time/policy_s", "time/update_s"):  # fmt: skip
         assert key in rows[-1]
     assert load_checkpoint(run)["global_step"] == 512

@@ -5,7 +5,8 @@
 
 One panel per walker (every walker of any run), one line per run, labelled "model kind (run name)";
 x is the global step (env steps summed over all bodies), y the mean return of the last finished
-episodes that the trainer logs as ``return/<walker>`` (``--metric length`` plots episode lengths).
+episodes that the trainer logs as ``return/<walker>`` (``--metric length`` plots episode lengths,
+``--metric distance`` the metres the torso travelled).
 """
 
 from __future__ import annotations
@@ -87,7 +88,7 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("run_dirs", nargs="+", type=Path, metavar="RUN_DIR")
     p.add_argument("--out", type=Path, required=True, help="PNG file to write")
-    p.add_argument("--metric", default="return", choices=["return", "length"])
+    p.add_argument("--metric", default="return", choices=["return", "length", "distance"])
     p.add_argument("--smooth", type=int, default=1, help="moving-average window in iterations (default 1: none)")
     args = p.parse_args(argv)
     try:
