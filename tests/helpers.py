@@ -1,6 +1,11 @@
-"""Shared test fixtures' building blocks: a tiny training config that runs in about a second."""
+"""Building blocks shared by the tests: tiny training configs that run in about a second, and a hostile checkpoint."""
 
 from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import torch
 
 from mtnerve.config import Config, config_from_dict
 
@@ -17,3 +22,31 @@ def tiny_config(*overrides: str, kind: str = "nervenet", total_steps: int = 512)
         "wandb": {"mode": "disabled"},
     }  # fmt: skip
     return config_from_dict(base, list(overrides))
+
+
+def one_env_config(kind: str = "nervenet", walkers: tuple[str, ...] = ("Hopper", "Wolf"), total_steps: int = 64,
+                   seed: int = 1) -> Config:
+    """One env per walker, 32-step iterations with one epoch: checkpoints for loading and evaluation tests."""
+    return config_from_dict({
+        "model": {"kind": kind, "hidden": 16, "propagation_steps": 2, "mlp_layers": [16, 16],
+                  "value_layers": [16, 16], "output_layers": [16]},
+        "env": {"walkers": list(walkers), "envs_per_walker": 1},
+        "ppo": {"steps_per_env": 32, "epochs": 1, "minibatch_size": 32},
+        "train": {"total_steps": total_steps, "checkpoint_every": 1, "progress": False, "seed": seed},
+        "wandb": {"mode": "disabled"},
+    })  # fmt: skip
+
+
+class RunsCode:
+    """Unpickling this runs a shell command that creates ``marker``: the payload of a hostile checkpoint."""
+
+    def __init__(self, marker: Path) -> None:
+        self.marker = marker
+
+    def __reduce__(self):
+        return (os.system, (f"touch {self.marker}",))
+
+
+def write_hostile_checkpoint(path: Path, marker: Path, key: str = "policy") -> None:
+    """A file that looks like an mtnerve checkpoint but carries code (plain ``torch.save``, no weights_only)."""
+    torch.save({"format": "mtnerve-checkpoint", "version": 1, key: RunsCode(marker)}, path)

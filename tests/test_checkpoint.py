@@ -1,7 +1,5 @@
 """Checkpoints: round trip, refusal of code-carrying pickles, and clear errors on mismatch."""
 
-import os
-from pathlib import Path
 
 import pytest
 import torch
@@ -19,7 +17,7 @@ from mtnerve.checkpoint import (
 from mtnerve.models import build_model
 from mtnerve.ppo.rollout import task_morphologies
 from mtnerve.train import train
-from helpers import tiny_config as _tiny_config
+from helpers import RunsCode, tiny_config as _tiny_config
 
 
 def tiny_config(*overrides: str, kind: str = "nervenet"):
@@ -57,18 +55,10 @@ def test_checkpoint_holds_the_run_state(trained):
     assert len(list_checkpoints(trained.run_dir)) == 2  # keep_checkpoints
 
 
-class _RunsCode:
-    def __init__(self, marker: Path) -> None:
-        self.marker = marker
-
-    def __reduce__(self):
-        return (os.system, (f"touch {self.marker}",))
-
-
 def test_checkpoint_with_a_code_running_pickle_is_refused_without_running_it(tmp_path):
     marker = tmp_path / "marker"
     path = tmp_path / "evil.pt"
-    torch.save({"format": FORMAT, "version": VERSION, "policy": _RunsCode(marker)}, path)
+    torch.save({"format": FORMAT, "version": VERSION, "policy": RunsCode(marker)}, path)
     with pytest.raises(CheckpointError, match="refused"):
         load_checkpoint(path)
     assert not marker.exists()

@@ -2,7 +2,6 @@
 
 import argparse
 import json
-import os
 import subprocess
 import sys
 from pathlib import Path
@@ -10,28 +9,20 @@ from pathlib import Path
 import gymnasium
 import gymnasium as gym
 import pytest
-import torch
 
 import mtnerve  # noqa: F401
 from mtnerve import cli
-from mtnerve.config import config_from_dict
 from mtnerve.evaluate import EvalError, add_eval_arguments, evaluate, make_eval_env, run_eval
 from mtnerve.inference import load_policy
 from mtnerve.train import train
+from helpers import one_env_config, write_hostile_checkpoint
 
 REPO = Path(__file__).resolve().parent.parent
 ASSETS = Path(gymnasium.__file__).parent / "envs/mujoco/assets"
 
 
 def tiny_config(kind: str):
-    return config_from_dict({
-        "model": {"kind": kind, "hidden": 16, "propagation_steps": 2, "mlp_layers": [16, 16],
-                  "value_layers": [16, 16], "output_layers": [16]},
-        "env": {"walkers": ["Hopper", "HalfHumanoid"], "envs_per_walker": 1},
-        "ppo": {"steps_per_env": 32, "epochs": 1, "minibatch_size": 32},
-        "train": {"total_steps": 64, "checkpoint_every": 1, "progress": False, "seed": 2},
-        "wandb": {"mode": "disabled"},
-    })  # fmt: skip
+    return one_env_config(kind, walkers=("Hopper", "HalfHumanoid"), total_steps=64, seed=2)
 
 
 @pytest.fixture(scope="module")
@@ -151,14 +142,6 @@ def test_eval_fails_clearly_with_exit_code_2(case, message, nervenet_run, mlp_ru
     assert err.startswith("mtnerve eval: error:") and message in err and "Traceback" not in err
 
 
-class _RunsCode:
-    def __init__(self, marker: Path) -> None:
-        self.marker = marker
-
-    def __reduce__(self):
-        return (os.system, (f"touch {self.marker}",))
-
-
 def _cli_has_eval() -> bool:
     sub = next(a for a in cli.build_parser()._actions if isinstance(a, argparse._SubParsersAction))
     return "eval" in sub.choices
@@ -167,7 +150,7 @@ def _cli_has_eval() -> bool:
 def test_checkpoint_holding_pickled_code_is_refused_by_eval_without_running_it(tmp_path, capsys):
     marker = tmp_path / "pwned"
     bad = tmp_path / "evil.pt"
-    torch.save({"format": "mtnerve-checkpoint", "version": 1, "payload": _RunsCode(marker)}, bad)
+    write_hostile_checkpoint(bad, marker)
     assert run_eval(eval_args("--checkpoint", str(bad), "--env", "mtnerve/Walker-Hopper-v0")) == 2
     assert "refused" in capsys.readouterr().err
     commands = [[sys.executable, "-m", "mtnerve.evaluate"]]

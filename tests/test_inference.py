@@ -1,6 +1,5 @@
 """load_policy: a checkpoint becomes a policy that acts exactly like the trained one, on any body it supports."""
 
-import os
 from pathlib import Path
 
 import gymnasium
@@ -10,25 +9,18 @@ import torch
 
 import mtnerve  # noqa: F401
 from mtnerve.checkpoint import CheckpointError
-from mtnerve.config import config_from_dict
 from mtnerve.inference import LoadedPolicy, UnsupportedBodyError, load_policy
 from mtnerve.morphology import Morphology
 from mtnerve.train import train
 from mtnerve.walkers import WALKER_SPECS
+from helpers import one_env_config, write_hostile_checkpoint
 
 ASSETS = Path(gymnasium.__file__).parent / "envs/mujoco/assets"
 
 
 def tiny_config(kind: str):
     """Two walkers, one env each, one 32-step iteration, wandb off."""
-    return config_from_dict({
-        "model": {"kind": kind, "hidden": 16, "propagation_steps": 2, "mlp_layers": [16, 16],
-                  "value_layers": [16, 16], "output_layers": [16]},
-        "env": {"walkers": ["Hopper", "Wolf"], "envs_per_walker": 1},
-        "ppo": {"steps_per_env": 32, "epochs": 1, "minibatch_size": 32},
-        "train": {"total_steps": 64, "checkpoint_every": 1, "progress": False, "seed": 1},
-        "wandb": {"mode": "disabled"},
-    })  # fmt: skip
+    return one_env_config(kind, walkers=("Hopper", "Wolf"), total_steps=64, seed=1)
 
 
 @pytest.fixture(scope="module", params=["nervenet", "mlp"])
@@ -105,18 +97,10 @@ def test_only_graph_models_drive_an_unseen_body(trained):
         assert isinstance(UnsupportedBodyError("x"), ValueError)
 
 
-class _RunsCode:
-    def __init__(self, marker: Path) -> None:
-        self.marker = marker
-
-    def __reduce__(self):
-        return (os.system, (f"touch {self.marker}",))
-
-
 def test_checkpoint_holding_pickled_code_is_refused_without_running_it(tmp_path):
     marker = tmp_path / "pwned"
     bad = tmp_path / "evil.pt"
-    torch.save({"format": "mtnerve-checkpoint", "version": 1, "payload": _RunsCode(marker)}, bad)
+    write_hostile_checkpoint(bad, marker)
     with pytest.raises(CheckpointError, match="refused"):
         load_policy(bad)
     assert not marker.exists()

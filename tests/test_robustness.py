@@ -7,9 +7,9 @@ import math
 import pytest
 
 import mtnerve  # noqa: F401
-from mtnerve.config import config_from_dict
 from mtnerve.robustness import CELLS_FILE, STUDY_LEVELS, factors_for, run_sweep
 from mtnerve.train import train
+from helpers import one_env_config
 
 SMALL = dict(episodes=1, seed=0, grid=(0.5, 1.0, 1.5), max_steps=15, progress=False, plots=False)
 
@@ -17,13 +17,7 @@ SMALL = dict(episodes=1, seed=0, grid=(0.5, 1.0, 1.5), max_steps=15, progress=Fa
 @pytest.fixture(scope="module")
 def ckpt(tmp_path_factory):
     run = tmp_path_factory.mktemp("run")
-    cfg = config_from_dict({
-        "model": {"kind": "nervenet", "hidden": 16, "propagation_steps": 2, "value_layers": [16, 16], "output_layers": [16]},
-        "env": {"walkers": ["Hopper", "Wolf"], "envs_per_walker": 1},
-        "ppo": {"steps_per_env": 32, "epochs": 1, "minibatch_size": 32},
-        "train": {"total_steps": 64, "checkpoint_every": 1, "progress": False, "seed": 4},
-        "wandb": {"mode": "disabled"},
-    })  # fmt: skip
+    cfg = one_env_config(total_steps=64, seed=4)
     train(cfg, run)
     return run
 

@@ -7,8 +7,8 @@ from pathlib import Path
 import pytest
 
 import mtnerve  # noqa: F401
-from mtnerve.config import config_from_dict
 from mtnerve.train import train
+from helpers import one_env_config
 
 REPO = Path(__file__).resolve().parent.parent
 
@@ -23,13 +23,7 @@ def tool(name: str):
 @pytest.fixture(scope="module")
 def run(tmp_path_factory):
     run = tmp_path_factory.mktemp("run")
-    cfg = config_from_dict({
-        "model": {"kind": "nervenet", "hidden": 16, "propagation_steps": 2, "value_layers": [16, 16], "output_layers": [16]},
-        "env": {"walkers": ["Hopper", "Wolf"], "envs_per_walker": 1},
-        "ppo": {"steps_per_env": 32, "epochs": 1, "minibatch_size": 32},
-        "train": {"total_steps": 192, "checkpoint_every": 1, "progress": False, "seed": 5},
-        "wandb": {"mode": "disabled"},
-    })  # fmt: skip
+    cfg = one_env_config(total_steps=192, seed=5)
     train(cfg, run)
     return run
 
