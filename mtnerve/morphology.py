@@ -60,6 +60,17 @@ def joint_stem(name: str) -> str:
     return "_".join(tokens) or "joint"
 
 
+def compile_mjcf(path: str | Path) -> mujoco.MjModel:
+    """Compile an MJCF file, raising :class:`MorphologyError` naming the file if it is missing or broken."""
+    path = Path(path)
+    if not path.is_file():
+        raise MorphologyError(f"{path}: no such MJCF file")
+    try:
+        return mujoco.MjModel.from_xml_path(str(path))
+    except Exception as exc:  # mujoco raises ValueError with the parser's message
+        raise MorphologyError(f"{path}: MuJoCo cannot compile this file: {exc}") from exc
+
+
 @dataclass(frozen=True)
 class Node:
     """One graph node. ``parent`` is a node index (``-1`` for the root); ids are MuJoCo ids or -1."""
@@ -109,13 +120,7 @@ class Morphology:
     def from_xml(cls, path: str | Path, *, body_nodes: bool = False, name: str | None = None) -> "Morphology":
         """Read any MJCF file. Raises :class:`MorphologyError` naming the file on any problem."""
         path = Path(path)
-        if not path.is_file():
-            raise MorphologyError(f"{path}: no such MJCF file")
-        try:
-            model = mujoco.MjModel.from_xml_path(str(path))
-        except Exception as exc:  # mujoco raises ValueError with the parser's message
-            raise MorphologyError(f"{path}: MuJoCo cannot compile this file: {exc}") from exc
-        return cls.from_model(model, name=name or path.stem, source=str(path), body_nodes=body_nodes)
+        return cls.from_model(compile_mjcf(path), name=name or path.stem, source=str(path), body_nodes=body_nodes)
 
     @classmethod
     def from_model(

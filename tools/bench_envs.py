@@ -51,7 +51,7 @@ def main() -> None:
     for walker in mtnerve.WALKERS:
         env = gym.make(mtnerve.env_id(walker))
         inner = env.unwrapped
-        model, data = mujoco.MjModel.from_xml_path(str(mtnerve.WALKER_SPECS[walker].xml_path)), None
+        model = mujoco.MjModel.from_xml_path(str(mtnerve.WALKER_SPECS[walker].xml_path))
         data = mujoco.MjData(model)
         actions = np.random.default_rng(0).uniform(-1, 1, (args.steps, inner.action_space.shape[0])).astype(np.float32)
         env_rate(env, actions[:200])  # warm-up

@@ -19,7 +19,7 @@ import gymnasium as gym
 import mujoco
 import numpy as np
 
-from mtnerve.morphology import QVEL_CLIP, Morphology, MorphologyError
+from mtnerve.morphology import QVEL_CLIP, Morphology, MorphologyError, compile_mjcf
 from mtnerve.walkers import WALKER_SPECS, TerminationRule, unhealthy_check
 
 
@@ -91,9 +91,9 @@ class WalkerEnv(gym.Env):
         self.frame_skip = int(frame_skip)
         self.mass_scale, self.strength_scale = float(mass_scale), float(strength_scale)
 
-        # Morphology.from_xml checks the file and gives clear errors before we touch the model.
-        self.morphology = Morphology.from_xml(xml_file, body_nodes=body_nodes, name=name)
-        self.model = mujoco.MjModel.from_xml_path(str(xml_file))
+        # Compiled once: the Morphology is read from the same model (before any scaling edits it).
+        self.model = compile_mjcf(xml_file)
+        self.morphology = Morphology.from_model(self.model, name=name, source=str(xml_file), body_nodes=body_nodes)
         self.data = mujoco.MjData(self.model)
         if self.morphology.root_x_qpos is None:
             raise MorphologyError(f"{xml_file}: the root has no forward (x) translation, so there is no forward reward")
