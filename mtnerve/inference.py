@@ -179,15 +179,44 @@ class WeightTransfer:
     normalizer: bool
 
 
+def _body_key(d: dict) -> tuple:
+    """A body description's structure (everything but its name and file), comparable across runs."""
+    nodes = tuple(tuple(sorted(n.items())) for n in d["nodes"])
+    return (d["root_kind"], nodes, d["obs_dim"], d["act_dim"])
+
+
+def _task_sources(bodies: list[Morphology], saved: list[dict]) -> list[int | None]:
+    """Per new task, the index of the checkpoint task with the same body (same name preferred), or None."""
+    out: list[int | None] = []
+    for m in bodies:
+        d = m.describe()
+        same = [i for i, s in enumerate(saved) if _body_key(s) == _body_key(d)]
+        named = [i for i in same if saved[i]["name"] == d["name"]]
+        out.append((named or same or [None])[0])
+    return out
+
+
+def _source_key(key: str, per_task: tuple[str, ...], source: list[int | None]) -> str | None:
+    """The checkpoint's name for parameter ``key``: itself if shared, the matched task's entry if
+    per task (``prefix.j.rest`` → ``prefix.i.rest``), None for a task with no match."""
+    for prefix in per_task:
+        if key.startswith(prefix + "."):
+            task, _, rest = key[len(prefix) + 1 :].partition(".")
+            i = source[int(task)]
+            return None if i is None else ".".join(filter(None, (prefix, str(i), rest)))
+    return key
+
+
 def init_from_checkpoint(policy: Policy, path: str | Path, obs_normalizer: Any = None) -> WeightTransfer:
     """Start ``policy`` (and ``obs_normalizer``) from a checkpoint's weights, for fine-tuning (``--init-from``).
 
     The models must be of the same kind and sizes (the checkpoint's ``model`` config equal to the one
-    ``policy`` was built from); the bodies may differ. Every parameter whose name and shape match is
-    copied, which for NerveNet is the whole shared graph network and output head; per-task parts of a
-    body the checkpoint has not seen (e.g. NerveNet's per-task value MLPs when tasks differ) keep their
-    fresh init and are listed in ``skipped``. Normaliser statistics are per node type and feature,
-    so they transfer to any body.
+    ``policy`` was built from); the bodies may differ. Shared parameters are copied by name (for
+    NerveNet the whole graph network and output head). Per-task parameters (``policy.per_task``:
+    NerveNet's value MLPs, the MLP baselines' per-body layers) are matched **by body**: new task ``j``
+    takes the entries of the checkpoint task whose body has the same structure, preferring the same
+    name, whatever its index; a body the checkpoint has not seen keeps its fresh init, listed in
+    ``skipped``. Normaliser statistics are per node type and feature, so they transfer to any body.
     """
     from mtnerve.checkpoint import CheckpointError
 
@@ -202,7 +231,13 @@ def init_from_checkpoint(policy: Policy, path: str | Path, obs_normalizer: Any =
             pairs = ", ".join(f"model.{k}: checkpoint {saved.get(k)!r} vs config {now.get(k)!r}" for k in diff)
             raise CheckpointError(f"{ckpt['path']}: --init-from needs the same model ({pairs})")
     own = policy.state_dict()
-    take = {k: v for k, v in ckpt["policy"].items() if k in own and own[k].shape == v.shape}
+    saved = ckpt["policy"]
+    source = _task_sources(policy.morphologies, ckpt["bodies"])
+    take = {}
+    for key, value in own.items():
+        src = _source_key(key, policy.per_task, source)
+        if src is not None and src in saved and saved[src].shape == value.shape:
+            take[key] = saved[src]
     policy.load_state_dict(take, strict=False)
     restored = False
     if obs_normalizer is not None and ckpt.get("obs_normalizer") is not None:

@@ -125,3 +125,26 @@ def test_init_from_checkpoint_copies_shared_weights_to_a_model_of_other_bodies(t
         want = loaded.act(obs, other[0])
         got = fresh([norm.normalize(torch.from_numpy(obs), other[0])], [other[0]], with_value=False).mean[0]
     np.testing.assert_allclose(got.clamp(-1, 1).numpy(), want, atol=1e-6)
+
+
+def test_init_from_checkpoint_maps_per_task_weights_by_body_not_by_index(trained):
+    """Wolf is task 1 of the checkpoint and task 0 of the new run: its per-task layers (NerveNet's
+    value MLP, every layer of the plain MLP) must come from checkpoint task 1, so the new model
+    computes exactly what the trained one computes for Wolf."""
+    from mtnerve.models import build_model
+    from mtnerve.ppo.normalizer import ObsNormalizer
+    from mtnerve.inference import init_from_checkpoint
+
+    run, _ = trained
+    loaded = load_policy(run)
+    wolf = Morphology.from_xml(WALKER_SPECS["Wolf"].xml_path, name="Wolf")
+    fresh = build_model(loaded.config.model, [wolf])
+    norm = ObsNormalizer()
+    report = init_from_checkpoint(fresh, run, norm)
+    assert report.skipped == [] and report.loaded
+    x = norm.normalize(torch.from_numpy(random_obs(wolf, 5)), wolf)
+    with torch.inference_mode():
+        got, want = fresh([x], [0]), loaded.policy([x], [1])
+    torch.testing.assert_close(got.mean[0], want.mean[0])
+    torch.testing.assert_close(got.log_std[0], want.log_std[0])
+    torch.testing.assert_close(got.value[0], want.value[0])

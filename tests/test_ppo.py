@@ -10,7 +10,7 @@ from mtnerve.models import build_model
 from mtnerve.models.base import gaussian_log_prob
 from mtnerve.morphology import Morphology
 from mtnerve.ppo import NonFiniteError, ObsNormalizer, PPOUpdater, RewardScaler, TaskBatch, ppo_loss
-from mtnerve.ppo.ppo import Minibatch
+from mtnerve.ppo.ppo import Minibatch, make_adam
 from mtnerve.ppo.rollout import task_morphologies
 from helpers import tiny_config
 
@@ -195,3 +195,24 @@ def test_stratified_and_random_mixing_give_the_same_loss_on_the_same_samples(bod
     torch.testing.assert_close(a, b, rtol=0, atol=1e-6)
     for k in pa:
         torch.testing.assert_close(pa[k], pb[k], rtol=0, atol=1e-6)
+
+
+def test_the_fused_adam_makes_the_same_steps_as_the_reference_loop(bodies):
+    torch.manual_seed(0)
+    cfg = tiny_config()
+    a, b = build_model(cfg.model, bodies), build_model(cfg.model, bodies)
+    b.load_state_dict(a.state_dict())
+    start = [p.detach().clone() for p in a.parameters()]
+    fused = make_adam(a.parameters(), lr=1e-2, eps=1e-5)
+    loop = torch.optim.Adam(b.parameters(), lr=1e-2, eps=1e-5, foreach=False, fused=False)
+    assert fused.defaults["fused"]
+    batches = fixed_batches(a, bodies)
+    for _ in range(3):
+        for policy, opt in ((a, fused), (b, loop)):
+            loss, _ = ppo_loss(policy, full_minibatch(batches), cfg.ppo)
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+    for (name, pa), pb in zip(a.named_parameters(), b.parameters()):
+        torch.testing.assert_close(pa, pb, rtol=1e-5, atol=1e-6, msg=name)
+    assert all(not torch.equal(p, p0) for p, p0 in zip(a.parameters(), start) if p.grad is not None)

@@ -3,7 +3,8 @@
 Both run for the same number of env steps with the same torch thread count, rollout and updates
 counted. Prints our time breakdown (env step, policy forward, PPO update), the update's achieved
 GFLOP/s beside the machine's 1024×1024 fp32 matmul rate, a plain-list vs SyncVectorEnv stepping
-comparison, and as the last line ``sps_ratio_vs_sb3=<ours/theirs>``.
+comparison, the ceiling this machine puts on our rate (env stepping as measured plus every matmul
+at the peak bf16 rate, all else free), and as the last line ``sps_ratio_vs_sb3=<ours/theirs>``.
 
     python tools/bench_training.py [--config configs/nervenet_multitask.yaml] [--steps 20480] [--threads 1]
 
@@ -149,6 +150,14 @@ def main() -> int:
     print(f"  update: {flops / 1e6:.2f} MFLOP per sample forward (x3 fwd+bwd), {update_samples} sample passes, "
           f"{update_gflops:.1f} GFLOP/s achieved vs a 1024x1024 matmul at {mm:.1f} GFLOP/s fp32 ({update_gflops / mm:.0%}), "
           f"{mm_bf16:.1f} GFLOP/s bf16 ({update_gflops / mm_bf16:.0%})")  # fmt: skip
+    # The best this machine could do: env stepping as measured, and the arithmetic of the rollout
+    # forward (one pass per step) and of the update (3 passes per sample per epoch) at the peak bf16
+    # matmul rate, with every elementwise op, gather and scatter free.
+    n = result.global_step
+    floor_s = env_s + (n + 3 * update_samples) * flops / (mm_bf16 * 1e9)
+    print(f"  ceiling: env step as measured + all matmul arithmetic at the bf16 peak ({mm_bf16:.0f} GFLOP/s), "
+          f"everything else free: {n / floor_s:.0f} steps/s, ratio <= {n / floor_s / theirs:.2f}; the update alone "
+          f"would have to run {upd_s / max(floor_s - env_s, 1e-9):.1f}x faster than now")  # fmt: skip
     print(f"sb3   (PPO MlpPolicy, Walker2d-v5, 8 envs, n_steps 256, 10 epochs, batch 64): {theirs:.0f} steps/s")
     print(f"sps_ratio_vs_sb3={ours / theirs:.2f}")
     return 0

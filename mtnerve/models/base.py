@@ -48,6 +48,9 @@ class Policy(nn.Module, ABC):
     """
 
     supports_unseen_bodies: ClassVar[bool] = False
+    #: Dotted names of the ModuleLists/ParameterLists indexed by task (entry ``i`` belongs to
+    #: ``morphologies[i]``): what ``--init-from`` maps between runs by body rather than by index.
+    per_task: ClassVar[tuple[str, ...]] = ()
 
     def __init__(self, morphologies: Sequence[Morphology]) -> None:
         super().__init__()

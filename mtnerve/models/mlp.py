@@ -27,6 +27,7 @@ class _MLPPolicy(Policy):
 
     supports_unseen_bodies = False
     kind = "mlp"
+    per_task = ("pi", "vf", "log_std")
 
     def __init__(self, cfg: ModelConfig, morphologies: Sequence[Morphology]) -> None:
         super().__init__(morphologies)
@@ -103,6 +104,7 @@ class MLPSharing(_MLPPolicy):
     """Per-body input layer (``obs_dim → h₁``) and output layer, shared hidden layers."""
 
     kind = "mlp_sharing"
+    per_task = ("pi.first", "pi.out", "vf.first", "vf.out", "log_std")
 
     def __init__(self, cfg: ModelConfig, morphologies: Sequence[Morphology]) -> None:
         super().__init__(cfg, morphologies)
@@ -124,6 +126,7 @@ class MLPAggregation(_MLPPolicy):
     matrix without bias, one shared bias), shared layers above, per-body output layer."""
 
     kind = "mlp_aggregation"
+    per_task = ("pi.first", "pi.out", "vf.first", "vf.out", "log_std")
 
     def __init__(self, cfg: ModelConfig, morphologies: Sequence[Morphology]) -> None:
         super().__init__(cfg, morphologies)

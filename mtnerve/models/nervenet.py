@@ -334,6 +334,7 @@ class NerveNet(Policy):
     """NerveNet policy (and value) over any bodies of the same node-type kind. See the module docstring."""
 
     supports_unseen_bodies = True
+    per_task = ("value_mlps",)
     graph = "tree"
 
     def __init__(self, cfg: ModelConfig, morphologies: Sequence[Morphology]) -> None:

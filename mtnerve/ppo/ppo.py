@@ -127,12 +127,24 @@ def explained_variance(values: Tensor, returns: Tensor) -> float:
     return float("nan") if var == 0 else float(1 - (returns - values).var() / var)
 
 
+def make_adam(params, lr: float, eps: float) -> torch.optim.Adam:
+    """Adam with PyTorch's fused kernel where it exists (one pass over all parameters): the same
+    update as the per-parameter loop, which took 2.9 ms against 0.4 ms per step for NerveNet's 51
+    parameter tensors on the 2-core dev CPU (about 5% of a PPO minibatch). Falls back to the loop
+    for parameters the fused kernel does not take."""
+    params = list(params)
+    try:
+        return torch.optim.Adam(params, lr=lr, eps=eps, fused=True)
+    except (RuntimeError, ValueError):
+        return torch.optim.Adam(params, lr=lr, eps=eps)
+
+
 class PPOUpdater:
     """Owns the optimiser and the learning-rate schedule of one run."""
 
     def __init__(self, policy: Policy, cfg: PPOConfig) -> None:
         self.policy, self.cfg = policy, cfg
-        self.optimizer = torch.optim.Adam(policy.parameters(), lr=cfg.lr, eps=cfg.adam_eps)
+        self.optimizer = make_adam(policy.parameters(), cfg.lr, cfg.adam_eps)
         self.lr = cfg.lr  # the current base lr (changed by the schedule)
 
     # ------------------------------------------------------------------ learning rate
