@@ -214,14 +214,19 @@ def train(
             "episode_returns": [list(w) for w in windows],
             "episode_lengths": [list(w) for w in length_windows],
             "episode_distances": [list(w) for w in distance_windows],
+            "envs": [task.state_dict() for task in tasks],
         }
         return save_checkpoint(state, run_dir, iteration, cfg.train.keep_checkpoints)
 
-    # Environments restart from fresh episodes (their MuJoCo state is not checkpointed); a resumed
-    # run reseeds them from the iteration so it does not replay the first episodes.
+    # A resumed run continues every environment exactly where the checkpoint left it (so it computes
+    # what the uninterrupted run would have). Checkpoints from before env states were saved restart
+    # the envs from fresh episodes, reseeded from the iteration so they do not replay the first ones.
     env_seed = cfg.train.seed * 1_000_003 + iteration * 7919
     for i, task in enumerate(tasks):
         task.reset(seed=env_seed + 1000 * i)
+    if ckpt is not None and ckpt.get("envs") is not None:
+        for task, saved in zip(tasks, ckpt["envs"], strict=True):
+            task.load_state_dict(saved)
 
     wb = _wandb_run(cfg, run_dir)
     bar = tqdm(total=total_steps, initial=global_step, unit="step", disable=not cfg.train.progress, dynamic_ncols=True)

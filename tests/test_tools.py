@@ -81,3 +81,25 @@ def test_robustness_sweep_cli_writes_results(run, tmp_path):
             "--grid", "1.0", "--no-study", "--max-steps", "10"]  # fmt: skip
     assert tool("robustness_sweep").main(argv) == 0
     assert {p.name for p in out.iterdir()} >= {"results.csv", "summary.md", "robustness.png", "cells.jsonl"}
+
+
+def test_multitask_ratio_is_one_for_a_run_against_itself_and_uses_the_last_rows(run, tmp_path, capsys):
+    for walker in ("Hopper", "Wolf"):
+        (tmp_path / walker).symlink_to(run, target_is_directory=True)
+    ratio = tool("multitask_ratio")
+    out = tmp_path / "table.md"
+    assert ratio.main(["--pair", "self", str(run), str(tmp_path / "{walker}"), "--out", str(out)]) == 0
+    assert capsys.readouterr().out.strip().splitlines()[-1] == "mean_ratio=1.00"
+    assert "| **mean** | | | **100%** |" in out.read_text()
+    rows = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
+    last = [r["return/Hopper"] for r in rows if r.get("return/Hopper") is not None][-1]
+    assert ratio.final_returns(run, 1)[1]["Hopper"] == pytest.approx(last)
+
+
+def test_multitask_ratio_refuses_a_pattern_without_walker_and_a_missing_run(run, tmp_path, capsys):
+    ratio = tool("multitask_ratio")
+    with pytest.raises(SystemExit):
+        ratio.main(["--pair", "x", str(run), str(tmp_path / "single")])
+    assert "{walker}" in capsys.readouterr().err
+    with pytest.raises(SystemExit, match="no metrics.jsonl"):
+        ratio.main(["--pair", "x", str(run), str(tmp_path / "missing-{walker}")])

@@ -9,6 +9,7 @@ import time
 from pathlib import Path
 
 import pytest
+import torch
 import yaml
 
 from mtnerve import cli
@@ -178,3 +179,21 @@ def test_cli_takes_overrides_before_and_after_options(tmp_path):
     assert (cfg.ppo.lr, cfg.model.kind, cfg.train.total_steps) == (1e-4, "mlp", 128)
     with pytest.raises(SystemExit):
         cli.main(["train", "--config", str(config), "--run-dir", str(tmp_path / "other"), "--bogus"])
+
+
+def test_a_resumed_run_computes_exactly_what_the_uninterrupted_run_computes(tmp_path):
+    """The checkpoint holds every env's physics, reset generator, time-limit clock and running
+    episode, so stop + resume reproduces the uninterrupted run bit for bit. A 20-step time limit
+    makes episodes end (and restart) on both sides of the checkpoint."""
+    cfg = tiny_config("env.env_kwargs.max_episode_steps=20", "train.checkpoint_every=1")
+    whole = train(cfg, tmp_path / "whole")
+    part = tmp_path / "part"
+    train(cfg, part, max_iterations=2)
+    resumed = train(resume_config(part), part, resume=True)
+    for (name, a), b in zip(whole.policy.state_dict().items(), resumed.policy.state_dict().values()):
+        assert torch.equal(a, b), name
+    rows_a, rows_b = read_metrics(tmp_path / "whole"), read_metrics(part)
+    assert len(rows_a) == len(rows_b) == 4 and sum(r["episodes"] for r in rows_a) > 8
+    for ra, rb in zip(rows_a, rows_b):
+        same = {k: v for k, v in ra.items() if not k.startswith("time/") and k != "sps"}
+        assert same == {k: rb[k] for k in same}, ra["iteration"]

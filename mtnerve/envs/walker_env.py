@@ -18,6 +18,7 @@ from typing import Any
 import gymnasium as gym
 import mujoco
 import numpy as np
+import torch
 
 from mtnerve.morphology import QVEL_CLIP, Morphology, MorphologyError, compile_mjcf
 from mtnerve.walkers import WALKER_SPECS, TerminationRule, unhealthy_check
@@ -183,6 +184,27 @@ class WalkerEnv(gym.Env):
             "distance": x_after - self._x_start,
         }
         return self._obs(), reward, not healthy, False, info
+
+    # ------------------------------------------------------------------ exact resume
+    def get_state(self) -> dict[str, Any]:
+        """Everything the next steps and resets depend on, as checkpoint-safe plain data: MuJoCo's
+        integration state (time, qpos, qvel, warm start, controls, ...), the episode's start x and
+        the reset-noise generator. :meth:`set_state` on an env of the same body continues exactly."""
+        spec = mujoco.mjtState.mjSTATE_INTEGRATION
+        physics = np.empty(mujoco.mj_stateSize(self.model, spec))
+        mujoco.mj_getState(self.model, self.data, physics, spec)
+        return {"physics": torch.from_numpy(physics), "x_start": self._x_start, "rng": self.np_random.bit_generator.state}
+
+    def set_state(self, state: dict[str, Any]) -> None:
+        """Restore what :meth:`get_state` returned (on an env built with the same arguments)."""
+        spec = mujoco.mjtState.mjSTATE_INTEGRATION
+        physics = state["physics"].numpy().astype(np.float64)
+        if physics.shape != (mujoco.mj_stateSize(self.model, spec),):
+            raise ValueError(f"saved physics state has {physics.shape[0]} numbers; this body's model needs "
+                             f"{mujoco.mj_stateSize(self.model, spec)}")  # fmt: skip
+        mujoco.mj_setState(self.model, self.data, physics, spec)
+        self._x_start = float(state["x_start"])
+        self.np_random.bit_generator.state = state["rng"]
 
     def render(self):
         if self.render_mode != "rgb_array":

@@ -155,7 +155,12 @@ class RewardScaler:
         return (reward.to(torch.float64) / std).clamp(-self.clip, self.clip).to(torch.float32)
 
     def state_dict(self) -> dict:
-        return self.rms.state_dict()
+        return {**self.rms.state_dict(), "returns": self.returns.clone()}
 
     def load_state_dict(self, state: dict) -> None:
         self.rms.load_state_dict(state)
+        returns = state.get("returns")  # absent in checkpoints from before exact resume: start from 0
+        if returns is not None:
+            if returns.shape != self.returns.shape:
+                raise ValueError(f"reward scaler holds {returns.numel()} env returns, expected {self.returns.numel()}")
+            self.returns = returns.to(torch.float64).clone()

@@ -77,9 +77,43 @@ class TaskEnvs:
             self.obs[j] = obs
         return self.obs, reward, terminated, truncated, final_obs, finished
 
+    def state_dict(self) -> dict:
+        """The envs' exact state (physics, reset generators, time-limit counters) and the running
+        episodes' observations, returns and lengths, for a resume that continues bit for bit."""
+        return {
+            "obs": torch.from_numpy(self.obs.copy()),
+            "ep_return": torch.from_numpy(self.ep_return.copy()),
+            "ep_length": torch.from_numpy(self.ep_length.copy()),
+            "envs": [dict(env.unwrapped.get_state(), elapsed=_time_limit(env)._elapsed_steps) for env in self.envs],
+        }
+
+    def load_state_dict(self, state: dict) -> None:
+        """Restore :meth:`state_dict` (after :meth:`reset`, which readies the wrappers)."""
+        if len(state["envs"]) != self.n or tuple(state["obs"].shape) != self.obs.shape:
+            raise ValueError(
+                f"saved state holds {len(state['envs'])} envs with observations {tuple(state['obs'].shape)}; "
+                f"this task has {self.n} envs with {self.obs.shape}"
+            )
+        for env, saved in zip(self.envs, state["envs"]):
+            env.unwrapped.set_state(saved)
+            _time_limit(env)._elapsed_steps = int(saved["elapsed"])
+        self.obs[:] = state["obs"].numpy()
+        self.ep_return[:] = state["ep_return"].numpy()
+        self.ep_length[:] = state["ep_length"].numpy()
+
     def close(self) -> None:
         for env in self.envs:
             env.close()
+
+
+def _time_limit(env: gym.Env) -> gym.wrappers.TimeLimit:
+    """The TimeLimit wrapper in ``env``'s wrapper chain (``gym.make`` adds one from the registration)."""
+    e = env
+    while not isinstance(e, gym.wrappers.TimeLimit):
+        if not isinstance(e, gym.Wrapper):
+            raise ValueError(f"{env} has no TimeLimit wrapper, so its episode clock cannot be saved")
+        e = e.env
+    return e
 
 
 @dataclass
