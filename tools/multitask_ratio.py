@@ -6,8 +6,9 @@
 
 Each ``--pair LABEL MULTI SINGLE`` names a multi-task run directory and a pattern of single-task run
 directories (``{walker}`` is replaced by each walker of the multi-task run). A run's return on a walker
-is the mean over its last ``--last`` logged iterations of ``return/<walker>`` (each itself the mean of
-the latest finished episodes). Compare runs with the same per-walker step budget and update schedule.
+is the mean over its last ``--last`` logged iterations (default 40, as the paper's Table 2) of
+``return/<walker>`` (each itself the mean of the latest finished episodes). Compare runs with the same
+per-walker step budget and update schedule.
 
 Prints a Markdown table (multi, single, ratio per walker, and the mean ratio per pair), writes it to
 ``--out`` if given, and as the last line ``mean_ratio=<first pair's mean ratio>``.
@@ -46,7 +47,7 @@ def final_returns(run_dir: Path, last: int) -> tuple[int, dict[str, float]]:
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--pair", nargs=3, action="append", metavar=("LABEL", "MULTI", "SINGLE"), required=True)
-    parser.add_argument("--last", type=int, default=10, help="logged iterations averaged per run (default 10)")
+    parser.add_argument("--last", type=int, default=40, help="logged iterations averaged per run (default 40, the paper's)")
     parser.add_argument("--out", type=Path, help="also write the table to this Markdown file")
     args = parser.parse_args(argv)
     if args.last < 1:
