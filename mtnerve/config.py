@@ -100,7 +100,11 @@ class TrainConfig:
         every environment (a multiple of ``env.num_envs``).
     checkpoint_every: iterations between checkpoints (one is always written at the end).
     keep_checkpoints: how many of the newest checkpoints stay on disk.
-    torch_threads: ``torch.set_num_threads``; 1 is fastest for these small networks on 2 cores.
+    torch_threads: ``torch.set_num_threads`` for the PPO update (and everything but the rollout).
+    rollout_threads: torch threads while collecting the rollout. Its forwards are small (one graph
+        per env) and gain nothing from more threads, while idle OpenMP workers spin against the
+        single-threaded MuJoCo stepping: with 2 update threads on the 2-core dev machine, a 1-thread
+        rollout made training 8% faster (``tools/bench_training.py --threads 2``).
     progress: show a tqdm progress bar.
     precision: "float32" or "bfloat16", the dtype of the graph models' propagation matmuls in the
         rollout and the update (weights, states, log-probs, losses and Adam stay float32). bfloat16
@@ -111,6 +115,7 @@ class TrainConfig:
     total_steps: int = 1_000_000
     seed: int = 0
     torch_threads: int = 1
+    rollout_threads: int = 1
     checkpoint_every: int = 10
     keep_checkpoints: int = 3
     progress: bool = True
@@ -249,6 +254,7 @@ def _check_values(cfg: Config) -> None:
 
     need(t.total_steps > 0, "train.total_steps", f"must be a positive number of env steps, got {t.total_steps}")
     need(t.torch_threads > 0, "train.torch_threads", f"must be positive, got {t.torch_threads}")
+    need(t.rollout_threads > 0, "train.rollout_threads", f"must be positive, got {t.rollout_threads}")
     need(t.checkpoint_every > 0, "train.checkpoint_every", f"must be positive, got {t.checkpoint_every}")
     need(t.keep_checkpoints > 0, "train.keep_checkpoints", f"must be positive, got {t.keep_checkpoints}")
     need(t.seed >= 0, "train.seed", f"must be non-negative, got {t.seed}")

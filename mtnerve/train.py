@@ -238,7 +238,9 @@ def train(
             t_iter = time.perf_counter()
             steps = min(T, steps_per_env_total - iteration * T)
             lr = updater.start_iteration(global_step / total_steps)
+            torch.set_num_threads(cfg.train.rollout_threads)
             times = collect_rollout(policy, tasks, buffer, obs_norm, reward_scaler, steps)
+            torch.set_num_threads(cfg.train.torch_threads)
             adv, ret = compute_gae(
                 buffer.rewards[:steps],
                 buffer.values[:steps],

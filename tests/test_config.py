@@ -50,6 +50,7 @@ def test_dotted_overrides_set_nested_values():
         ({}, ["ppo.nope=1"], "ppo.nope"),
         ({}, ["wandb.mode=sometimes"], "wandb.mode"),
         ({}, ["train.precision=float16"], "train.precision"),
+        ({}, ["train.rollout_threads=0"], "train.rollout_threads"),
         ({"model": {"kind": "mlp"}}, ["train.precision=bfloat16"], "train.precision"),  # graph models only
         ({}, ["train.precision=bfloat16", "model.message=attention"], "train.precision"),
     ],

@@ -112,8 +112,8 @@ def main() -> int:
         overrides.append(f"train.torch_threads={args.threads}")
     cfg = load_config(args.config, overrides)
     threads = cfg.train.torch_threads
-    print(f"machine: {os.cpu_count()} cpus, torch {torch.__version__}, {threads} torch thread(s), "
-          f"precision {cfg.train.precision}")  # fmt: skip
+    print(f"machine: {os.cpu_count()} cpus, torch {torch.__version__}, {threads} torch thread(s) for both sides "
+          f"(ours: {cfg.train.rollout_threads} in the rollout), precision {cfg.train.precision}")  # fmt: skip
     print(f"config: {args.config}  model={cfg.model.kind}  bodies={cfg.env.walkers + cfg.env.xml_files}  "
           f"envs={cfg.env.num_envs}  batch={cfg.batch_steps}  epochs={cfg.ppo.epochs}  minibatch={cfg.ppo.minibatch_size}")  # fmt: skip
 
