@@ -151,3 +151,33 @@ def test_rgb_array_render_gives_an_image():
     frame = env.render()
     env.close()
     assert frame.shape == (48, 64, 3) and frame.dtype == np.uint8 and frame.std() > 0
+
+
+@pytest.mark.parametrize("walker", ["Hopper", "Wolf"])
+def test_saved_state_continues_the_episode_and_the_next_reset_exactly(walker):
+    """``get_state`` mid-episode, ``set_state`` on a fresh env of the same body: the same actions give
+    the same observations, rewards and ends, and the reset after a fall draws the same noise."""
+    rng = np.random.default_rng(0)
+    a, b = gym.make(mtnerve.env_id(walker)).unwrapped, gym.make(mtnerve.env_id(walker)).unwrapped
+    a.reset(seed=5)
+    for _ in range(40):
+        a.step(rng.uniform(-1, 1, a.action_space.shape))
+    b.reset(seed=99)
+    b.set_state(a.get_state())
+    actions = rng.uniform(-1, 1, (300, *a.action_space.shape))
+    ended = 0
+    for act in actions:
+        out_a, out_b = a.step(act), b.step(act)
+        np.testing.assert_array_equal(out_a[0], out_b[0])
+        assert out_a[1:3] == out_b[1:3]
+        if out_a[2]:
+            ended += 1
+            np.testing.assert_array_equal(a.reset()[0], b.reset()[0])
+    assert walker == "Wolf" or ended > 0  # the Hopper falls (and resets) under random actions
+
+
+def test_a_saved_state_of_another_body_is_refused():
+    hopper, wolf = WalkerEnv("Hopper"), WalkerEnv("Wolf")
+    hopper.reset(seed=0), wolf.reset(seed=0)
+    with pytest.raises(ValueError, match="physics state"):
+        wolf.set_state(hopper.get_state())

@@ -193,7 +193,8 @@ class WalkerEnv(gym.Env):
         spec = mujoco.mjtState.mjSTATE_INTEGRATION
         physics = np.empty(mujoco.mj_stateSize(self.model, spec))
         mujoco.mj_getState(self.model, self.data, physics, spec)
-        return {"physics": torch.from_numpy(physics), "x_start": self._x_start, "rng": self.np_random.bit_generator.state}
+        rng = self.np_random.bit_generator.state
+        return {"physics": torch.from_numpy(physics), "x_start": self._x_start, "rng": rng}
 
     def set_state(self, state: dict[str, Any]) -> None:
         """Restore what :meth:`get_state` returned (on an env built with the same arguments)."""
