@@ -10,8 +10,9 @@ is the mean over its last ``--last`` logged iterations (default 40, as the paper
 ``return/<walker>`` (each itself the mean of the latest finished episodes). Compare runs with the same
 per-walker step budget and update schedule.
 
-Prints a Markdown table (multi, single, ratio per walker, and the mean ratio per pair), writes it to
-``--out`` if given, and as the last line ``mean_ratio=<first pair's mean ratio>``.
+Prints a Markdown table (multi, single, ratio per walker, and the mean ratio per pair; a walker whose
+single-task return is not positive gets no ratio and stays out of the mean), writes it to ``--out`` if
+given, and as the last line ``mean_ratio=<first pair's mean ratio>``.
 """
 
 from __future__ import annotations
@@ -67,9 +68,12 @@ def main(argv: list[str] | None = None) -> int:
             if walker not in single_ret:
                 raise SystemExit(f"error: {single_dir} logs no return for {walker}")
             s = single_ret[walker]
+            if s <= 0:  # a ratio to a non-positive return means nothing: shown, left out of the mean
+                lines.append(f"| {walker} | {m:.0f} | {s:.0f} ({s_step}) | n/a (single-task return <= 0) |")
+                continue
             ratios.append(m / s)
             lines.append(f"| {walker} | {m:.0f} | {s:.0f} ({s_step}) | {m / s:.0%} |")
-        means.append(sum(ratios) / len(ratios))
+        means.append(sum(ratios) / len(ratios) if ratios else math.nan)
         lines += [f"| **mean** | | | **{means[-1]:.0%}** |", ""]
     table = "\n".join(lines)
     print(table)
