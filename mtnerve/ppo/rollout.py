@@ -84,7 +84,7 @@ class TaskEnvs:
             "obs": torch.from_numpy(self.obs.copy()),
             "ep_return": torch.from_numpy(self.ep_return.copy()),
             "ep_length": torch.from_numpy(self.ep_length.copy()),
-            "envs": [dict(env.unwrapped.get_state(), elapsed=_time_limit(env)._elapsed_steps) for env in self.envs],
+            "envs": [dict(env.unwrapped.get_state(), elapsed=_elapsed_steps(env)) for env in self.envs],
         }
 
     def load_state_dict(self, state: dict) -> None:
@@ -96,7 +96,9 @@ class TaskEnvs:
             )
         for env, saved in zip(self.envs, state["envs"]):
             env.unwrapped.set_state(saved)
-            _time_limit(env)._elapsed_steps = int(saved["elapsed"])
+            limit = _time_limit(env)
+            if limit is not None and saved["elapsed"] is not None:
+                limit._elapsed_steps = int(saved["elapsed"])
         self.obs[:] = state["obs"].numpy()
         self.ep_return[:] = state["ep_return"].numpy()
         self.ep_length[:] = state["ep_length"].numpy()
@@ -106,14 +108,21 @@ class TaskEnvs:
             env.close()
 
 
-def _time_limit(env: gym.Env) -> gym.wrappers.TimeLimit:
-    """The TimeLimit wrapper in ``env``'s wrapper chain (``gym.make`` adds one from the registration)."""
+def _time_limit(env: gym.Env) -> gym.wrappers.TimeLimit | None:
+    """The TimeLimit wrapper in ``env``'s wrapper chain (``gym.make`` adds one unless
+    ``max_episode_steps`` is None), or None."""
     e = env
     while not isinstance(e, gym.wrappers.TimeLimit):
         if not isinstance(e, gym.Wrapper):
-            raise ValueError(f"{env} has no TimeLimit wrapper, so its episode clock cannot be saved")
+            return None
         e = e.env
     return e
+
+
+def _elapsed_steps(env: gym.Env) -> int | None:
+    """Steps into the current episode by the TimeLimit wrapper's clock (None without one)."""
+    limit = _time_limit(env)
+    return None if limit is None else int(limit._elapsed_steps)
 
 
 @dataclass
