@@ -106,10 +106,10 @@ class TrainConfig:
         single-threaded MuJoCo stepping: with 2 update threads on the 2-core dev machine, a 1-thread
         rollout made training 8% faster (``tools/bench_training.py --threads 2``).
     progress: show a tqdm progress bar.
-    precision: "float32" or "bfloat16", the dtype of the graph models' propagation matmuls in the
-        rollout and the update (weights, states, log-probs, losses and Adam stay float32). bfloat16
-        pays on CPUs with AMX / AVX512-BF16; it needs a nervenet/treenet model with the default
-        message (``mlp``, no ``message_layers``) and update (``gru``).
+    precision: "float32", or "bfloat16" to run every float32 matmul of the run (any model, forward and
+        backward, rollout and update) with bfloat16 inputs and float32 accumulation inside oneDNN;
+        tensors, weights and Adam stay float32 (see mtnerve/precision.py). Pays on CPUs with AMX /
+        AVX512-BF16; elsewhere PyTorch keeps float32.
     """
 
     total_steps: int = 1_000_000
@@ -259,11 +259,6 @@ def _check_values(cfg: Config) -> None:
     need(t.keep_checkpoints > 0, "train.keep_checkpoints", f"must be positive, got {t.keep_checkpoints}")
     need(t.seed >= 0, "train.seed", f"must be non-negative, got {t.seed}")
     choice(t.precision, ("float32", "bfloat16"), "train.precision")
-    if t.precision == "bfloat16":
-        need(m.kind in ("nervenet", "treenet") and m.message == "mlp" and not m.message_layers and m.update == "gru",
-             "train.precision", "bfloat16 needs model.kind nervenet/treenet with message 'mlp', no message_layers "
-             f"and update 'gru' (got kind {m.kind!r}, message {m.message!r}, message_layers {m.message_layers}, "
-             f"update {m.update!r})")  # fmt: skip
     if cfg.wandb.mode is not None:
         choice(cfg.wandb.mode, ("online", "offline", "disabled"), "wandb.mode")
 

@@ -40,6 +40,7 @@ from mtnerve.checkpoint import (
 )
 from mtnerve.config import Config, load_config, save_config
 from mtnerve.models import build_model
+from mtnerve.precision import set_matmul_precision
 from mtnerve.ppo.buffer import RolloutBuffer
 from mtnerve.ppo.gae import compute_gae
 from mtnerve.ppo.normalizer import ObsNormalizer, RewardScaler
@@ -156,8 +157,6 @@ def train(
     tasks = [TaskEnvs([make_env_fn(cfg.env, i, cfg.model.body_nodes)] * n) for i in range(len(names))]
     morphs = [t.morphology for t in tasks]
     policy = build_model(cfg.model, morphs)
-    if cfg.train.precision != "float32":
-        policy.set_precision(cfg.train.precision)  # the config check allows this only for graph models
     updater = PPOUpdater(policy, cfg.ppo)
     obs_norm = ObsNormalizer(clip=cfg.ppo.obs_clip) if cfg.ppo.norm_obs else None
     reward_scaler = RewardScaler(len(tasks), n, cfg.ppo.gamma, cfg.ppo.reward_clip) if cfg.ppo.norm_reward else None
@@ -233,6 +232,7 @@ def train(
     start_time, start_step = time.perf_counter(), global_step
     row: dict[str, Any] = {}
     done_here = 0
+    previous_precision = set_matmul_precision(cfg.train.precision)  # see mtnerve/precision.py
     try:
         while iteration < num_iterations and (max_iterations is None or done_here < max_iterations):
             t_iter = time.perf_counter()
@@ -296,6 +296,7 @@ def train(
             recent = {name[:6]: f"{row[f'return/{name}']:.0f}" for name in names if row[f"return/{name}"] is not None}
             bar.set_postfix(sps=f"{(global_step - start_step) / (time.perf_counter() - start_time):.0f}", **recent)
     finally:
+        torch.set_float32_matmul_precision(previous_precision)
         bar.close()
         for task in tasks:
             task.close()

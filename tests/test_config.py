@@ -51,8 +51,6 @@ def test_dotted_overrides_set_nested_values():
         ({}, ["wandb.mode=sometimes"], "wandb.mode"),
         ({}, ["train.precision=float16"], "train.precision"),
         ({}, ["train.rollout_threads=0"], "train.rollout_threads"),
-        ({"model": {"kind": "mlp"}}, ["train.precision=bfloat16"], "train.precision"),  # graph models only
-        ({}, ["train.precision=bfloat16", "model.message=attention"], "train.precision"),
     ],
 )
 def test_bad_config_values_are_refused_naming_the_key(data, overrides, key):

@@ -303,29 +303,43 @@ def test_forward_on_a_pyg_batch_equals_the_cached_forward(name, train_bodies):
 BF16_TOL = 3e-2  # bfloat16 keeps 8 mantissa bits (relative rounding 2⁻⁹ ≈ 0.2% per matmul input), over 4 steps
 
 
-@pytest.mark.parametrize("name", ["nervenet", "treenet", "value_gnn"])
-def test_bfloat16_forward_is_close_to_float32_forward(name, train_bodies):
+BF16_SUPPORTED = torch.backends.mkldnn.is_available() and torch.ops.mkldnn._is_mkldnn_bf16_supported()
+
+
+@pytest.mark.parametrize("name", ["nervenet", "treenet", "value_gnn", "mlp_sharing"])
+def test_bfloat16_matmul_precision_changes_outputs_by_rounding_only_and_is_restored(name, train_bodies):
+    from mtnerve.precision import matmul_precision
+
     model, bodies = make(name, train_bodies)
     obs = random_obs(bodies, [8, 8, 8])
-    gb = model.cache.get([(m, 8) for m in bodies])
-    x = gb.node_features(obs)
+    before = torch.get_float32_matmul_precision()
     with torch.no_grad():
-        ref, ref_out = model.policy_net(gb, x), model(obs, [0, 1, 2])
-        model.set_precision("bfloat16")
-        low, low_out = model.policy_net(gb, x), model(obs, [0, 1, 2])
-    for t in ref:  # final node states, in (-1, 1)
-        assert low[t].dtype == torch.float32
-        torch.testing.assert_close(low[t], ref[t], rtol=0, atol=BF16_TOL)
-        assert (low[t] - ref[t]).abs().mean() < BF16_TOL / 10
-    for a, b in zip(ref_out.mean + ref_out.value, low_out.mean + low_out.value):
+        ref = model(obs, [0, 1, 2])
+        with matmul_precision("bfloat16"):
+            low = model(obs, [0, 1, 2])
+        again = model(obs, [0, 1, 2])
+    assert torch.get_float32_matmul_precision() == before
+    worst = 0.0
+    for a, b, c in zip(ref.mean + ref.value, low.mean + low.value, again.mean + again.value):
         assert b.dtype == torch.float32
         torch.testing.assert_close(b, a, rtol=0, atol=BF16_TOL)
+        assert torch.equal(c, a)  # exact float32 again after the block
+        worst = max(worst, (b - a).abs().max().item())
+    if BF16_SUPPORTED:
+        assert worst > 0  # the bf16 path really ran
 
 
-def test_bfloat16_is_refused_for_a_network_without_the_fused_path(train_bodies):
-    model, _ = make("attention", train_bodies)
-    with pytest.raises(ValueError, match="bfloat16"):
-        model.set_precision("bfloat16")
+def test_matmul_precision_refuses_an_unknown_name_and_restores_after_an_error():
+    from mtnerve.precision import matmul_precision
+
+    with pytest.raises(ValueError, match="precision"):
+        with matmul_precision("float16"):
+            pass
+    before = torch.get_float32_matmul_precision()
+    with pytest.raises(RuntimeError):
+        with matmul_precision("bfloat16"):
+            raise RuntimeError("boom")
+    assert torch.get_float32_matmul_precision() == before
 
 
 def test_forward_under_an_outer_bfloat16_autocast_returns_float32(train_bodies):

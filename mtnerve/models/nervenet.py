@@ -43,7 +43,6 @@ OUTPUTS = ("shared", "per_stem")
 LOG_STDS = ("shared", "per_stem")
 VALUES = ("mlp", "gnn", "shared")
 READOUTS = ("root", "pool")
-PRECISIONS = ("float32", "bfloat16")
 
 
 def _key(et: EdgeType) -> str:
@@ -128,7 +127,6 @@ class GraphNetwork(nn.Module):
         # Outgoing edge types of each source type, in a fixed order: row j of a source's message block.
         self.out_edges = {t: [et for et in self.edge_types if et[0] == t] for t in self.node_types}
         self.fused = cfg.message == "mlp" and not cfg.message_layers
-        self.matmul_dtype: torch.dtype | None = None  # None: float32 (see NerveNet.set_precision)
 
         self.input = nn.ModuleDict(
             {t: mlp(len(NODE_FEATURES[t]), cfg.input_layers, d, out_activation=True) for t in self.node_types}
@@ -217,28 +215,19 @@ class GraphNetwork(nn.Module):
     def _forward_fused_gru(self, gb: GraphBatch, h: dict[str, Tensor]) -> dict[str, Tensor]:
         """The default network (one-Linear messages, GRU updates) with the GRU written out: the
         gates of ``nn.GRUCell``, with its parameters, in 5 elementwise ops (``nn.GRUCell`` is a
-        longer chain of unfused ops on CPU). Every weight is cast once per forward, not per step.
-
-        Matmuls run in ``self.matmul_dtype`` (bfloat16 on CPUs with AMX/AVX512-BF16: 3-4x the fp32
-        rate at these sizes); their outputs are cast back to float32 before any elementwise op,
-        because those are slower in bfloat16 on CPU (tanh about 5x), so states and gates stay float32.
+        longer chain of unfused ops on CPU).
 
         Not fused: the message Linear and the GRU's ``W_hh`` both read ``h_t``, but one
         ``(2304, 64) @ (64, 384)`` fp32 matmul took as long as two ``(64, 192)`` ones (1.11 vs 2 × 0.55 ms
         on the 2-core dev machine), and the backward of slicing its output wrote a zero-filled full-size gradient
         per slice, which made the fused version slower overall."""
         d = self.d
-        lowp = self.matmul_dtype
-
-        def cast(w: Tensor) -> Tensor:
-            return w if lowp is None else w.to(lowp)
-
-        msg = {t: (cast(self.message[t][0].weight), cast(self.message[t][0].bias)) for t in self.message}
-        cells = {t: (cast(c.weight_ih), cast(c.bias_ih), cast(c.weight_hh), cast(c.bias_hh)) for t, c in self.update.items()}
+        msg = {t: (self.message[t][0].weight, self.message[t][0].bias) for t in self.message}
+        cells = {t: (c.weight_ih, c.bias_ih, c.weight_hh, c.bias_hh) for t, c in self.update.items()}
 
         def linear(x: Tensor, w: Tensor, b: Tensor) -> Tensor:
-            """``(N, i) → (N, o)`` float32, computed in ``lowp``."""
-            return nn.functional.linear(x if lowp is None else x.to(lowp), w, b).float()
+            """``(N, i) → (N, o)``, float32 even under an outer autocast (gates and states stay float32)."""
+            return nn.functional.linear(x, w, b).float()
 
         for step in range(self.steps):
             dst_types = self.updated[step]
@@ -380,18 +369,6 @@ class NerveNet(Policy):
 
     def _edge_types(self, node_types: Sequence[str]) -> tuple[EdgeType, ...]:
         return self._graph_morphology(self.morphologies[0]).edge_types
-
-    def set_precision(self, precision: str) -> None:
-        """``"float32"`` or ``"bfloat16"``: the dtype of the propagation matmuls (weights and states
-        stay float32; see :meth:`GraphNetwork._forward_fused_gru`). bfloat16 needs the default network
-        (``message="mlp"`` without ``message_layers``, ``update="gru"``)."""
-        if precision not in PRECISIONS:
-            raise ValueError(f"precision must be one of {PRECISIONS}, got {precision!r}")
-        nets = [n for n in (self.policy_net, getattr(self, "value_net", None)) if n is not None]
-        if precision == "bfloat16" and not all(n.fused and n.update_kind == "gru" for n in nets):
-            raise ValueError("precision 'bfloat16' needs model.message='mlp' without message_layers and model.update='gru'")
-        for n in nets:
-            n.matmul_dtype = torch.bfloat16 if precision == "bfloat16" else None
 
     # ------------------------------------------------------------------ bodies
     def _graph_morphology(self, m: Morphology) -> Morphology:

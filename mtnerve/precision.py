@@ -1,0 +1,40 @@
+"""The precision of float32 matmuls during training: exact float32, or bfloat16 inside the matmul.
+
+``train.precision=bfloat16`` runs every float32 matmul of the run (forward and backward, rollout and
+update, every model) through oneDNN with bfloat16 inputs and float32 accumulation:
+``torch.set_float32_matmul_precision("medium")``, the CPU counterpart of TF32 on NVIDIA GPUs. Tensors,
+weights, gradients and Adam stay float32 and no cast is ever written out; oneDNN converts the operands
+while it packs them, which is why this beats casting around each matmul by hand (on the 2-core AMX dev
+CPU a ``(2304, 64) @ (64, 192)`` linear took 255 instead of 480 µs, a whole NerveNet PPO minibatch 12%
+less time; hand-written casts had saved 5%). On CPUs without bfloat16 units PyTorch keeps float32.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from contextlib import contextmanager
+
+import torch
+
+PRECISIONS = {"float32": "highest", "bfloat16": "medium"}
+
+
+def set_matmul_precision(precision: str) -> str:
+    """Make float32 matmuls run at ``precision`` ("float32" or "bfloat16") process-wide; returns the
+    previous ``torch.get_float32_matmul_precision()`` for ``torch.set_float32_matmul_precision``."""
+    if precision not in PRECISIONS:
+        raise ValueError(f"precision must be one of {tuple(PRECISIONS)}, got {precision!r}")
+    before = torch.get_float32_matmul_precision()
+    torch.set_float32_matmul_precision(PRECISIONS[precision])
+    return before
+
+
+@contextmanager
+def matmul_precision(precision: str) -> Iterator[None]:
+    """Within the block, float32 matmuls run at ``precision``; the previous setting comes back
+    afterwards, also on an exception."""
+    before = set_matmul_precision(precision)
+    try:
+        yield
+    finally:
+        torch.set_float32_matmul_precision(before)
