@@ -22,5 +22,5 @@ train:
   total_steps: 150000
   seed: 0
   torch_threads: 1
-  precision: float32  # bfloat16 runs the propagation matmuls in bf16 (faster update; see mtnerve/config.py)
+  precision: float32  # bfloat16: the update's matmuls with bf16 inputs inside oneDNN (faster on AMX CPUs; mtnerve/precision.py)
   checkpoint_every: 5

@@ -106,10 +106,10 @@ class TrainConfig:
         single-threaded MuJoCo stepping: with 2 update threads on the 2-core dev machine, a 1-thread
         rollout made training 8% faster (``tools/bench_training.py --threads 2``).
     progress: show a tqdm progress bar.
-    precision: "float32", or "bfloat16" to run every float32 matmul of the run (any model, forward and
-        backward, rollout and update) with bfloat16 inputs and float32 accumulation inside oneDNN;
-        tensors, weights and Adam stay float32 (see mtnerve/precision.py). Pays on CPUs with AMX /
-        AVX512-BF16; elsewhere PyTorch keeps float32.
+    precision: "float32", or "bfloat16" to run every float32 matmul of the PPO update (any model,
+        forward and backward) with bfloat16 inputs and float32 accumulation inside oneDNN; tensors,
+        weights and Adam stay float32 and the rollout stays exact (see mtnerve/precision.py). Pays on
+        CPUs with AMX / AVX512-BF16; elsewhere PyTorch keeps float32.
     """
 
     total_steps: int = 1_000_000

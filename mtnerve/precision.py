@@ -1,12 +1,14 @@
-"""The precision of float32 matmuls during training: exact float32, or bfloat16 inside the matmul.
+"""The precision of float32 matmuls in the PPO update: exact float32, or bfloat16 inside the matmul.
 
-``train.precision=bfloat16`` runs every float32 matmul of the run (forward and backward, rollout and
-update, every model) through oneDNN with bfloat16 inputs and float32 accumulation:
+``train.precision=bfloat16`` runs every float32 matmul of the PPO update (forward and backward, every
+model) through oneDNN with bfloat16 inputs and float32 accumulation:
 ``torch.set_float32_matmul_precision("medium")``, the CPU counterpart of TF32 on NVIDIA GPUs. Tensors,
 weights, gradients and Adam stay float32 and no cast is ever written out; oneDNN converts the operands
-while it packs them, which is why this beats casting around each matmul by hand (on the 2-core AMX dev
-CPU a ``(2304, 64) @ (64, 192)`` linear took 255 instead of 480 µs, a whole NerveNet PPO minibatch 12%
-less time; hand-written casts had saved 5%). On CPUs without bfloat16 units PyTorch keeps float32.
+while it packs them, which is why this beats casting around each matmul by hand. On the 2-core AMX dev
+CPU a ``(2304, 64) @ (64, 192)`` linear took 255 instead of 480 µs and an epoch of NerveNet PPO updates
+15% less time (hand-written casts had saved 5%). The rollout stays exact: its matmuls are tiny (one
+graph per env) and were 55% *slower* in bf16, the packing costing more than it saves. On CPUs without
+bfloat16 units PyTorch keeps float32.
 """
 
 from __future__ import annotations

@@ -40,7 +40,7 @@ from mtnerve.checkpoint import (
 )
 from mtnerve.config import Config, load_config, save_config
 from mtnerve.models import build_model
-from mtnerve.precision import set_matmul_precision
+from mtnerve.precision import matmul_precision
 from mtnerve.ppo.buffer import RolloutBuffer
 from mtnerve.ppo.gae import compute_gae
 from mtnerve.ppo.normalizer import ObsNormalizer, RewardScaler
@@ -232,7 +232,6 @@ def train(
     start_time, start_step = time.perf_counter(), global_step
     row: dict[str, Any] = {}
     done_here = 0
-    previous_precision = set_matmul_precision(cfg.train.precision)  # see mtnerve/precision.py
     try:
         while iteration < num_iterations and (max_iterations is None or done_here < max_iterations):
             t_iter = time.perf_counter()
@@ -254,7 +253,8 @@ def train(
             buffer.advantages[:steps], buffer.returns[:steps] = adv, ret
             t_update = time.perf_counter()
             try:
-                stats = updater.update(buffer.task_batches())
+                with matmul_precision(cfg.train.precision):  # the update only: see mtnerve/precision.py
+                    stats = updater.update(buffer.task_batches())
             except NonFiniteError as exc:
                 last = latest_checkpoint(run_dir)
                 raise TrainingError(
@@ -296,7 +296,6 @@ def train(
             recent = {name[:6]: f"{row[f'return/{name}']:.0f}" for name in names if row[f"return/{name}"] is not None}
             bar.set_postfix(sps=f"{(global_step - start_step) / (time.perf_counter() - start_time):.0f}", **recent)
     finally:
-        torch.set_float32_matmul_precision(previous_precision)
         bar.close()
         for task in tasks:
             task.close()

@@ -197,3 +197,15 @@ def test_a_resumed_run_computes_exactly_what_the_uninterrupted_run_computes(tmp_
     for ra, rb in zip(rows_a, rows_b):
         same = {k: v for k, v in ra.items() if not k.startswith("time/") and k != "sps"}
         assert same == {k: rb[k] for k in same}, ra["iteration"]
+
+
+def test_bfloat16_precision_changes_only_the_update_and_leaves_the_process_setting_alone(tmp_path):
+    before = torch.get_float32_matmul_precision()
+    exact = train(tiny_config(), tmp_path / "fp32", max_iterations=1).last_row
+    low = train(tiny_config("train.precision=bfloat16"), tmp_path / "bf16", max_iterations=1).last_row
+    assert torch.get_float32_matmul_precision() == before
+    # The rollout is exact in both, so the same episodes finish; the update's losses differ by rounding.
+    assert low["episodes"] == exact["episodes"] and low["return/Hopper"] == exact["return/Hopper"]
+    assert low["value_loss"] == pytest.approx(exact["value_loss"], rel=0.05)
+    if torch.backends.mkldnn.is_available() and torch.ops.mkldnn._is_mkldnn_bf16_supported():
+        assert low["value_loss"] != exact["value_loss"]

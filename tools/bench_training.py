@@ -6,7 +6,7 @@ GFLOP/s beside the machine's 1024×1024 fp32 matmul rate, a plain-list vs SyncVe
 comparison, the ceiling this machine puts on our rate (env stepping as measured plus every matmul
 at the peak bf16 rate, all else free), and as the last line ``sps_ratio_vs_sb3=<ours/theirs>``.
 
-    python tools/bench_training.py [--config configs/nervenet_multitask.yaml] [--steps 20480] [--threads 1]
+    python tools/bench_training.py [--config configs/nervenet_multitask.yaml] [--steps 20480] [--threads 1] [key=value ...]
 
 SB3 comes from the ``bench`` extra: ``pip install -e .[bench]``.
 """
@@ -104,12 +104,14 @@ def main() -> int:
     parser.add_argument("--config", default="configs/nervenet_multitask.yaml")
     parser.add_argument("--steps", type=int, default=20480, help="env steps for each side (>= 20k)")
     parser.add_argument("--threads", type=int, default=None, help="torch threads for both (default: the config's)")
+    parser.add_argument("overrides", nargs="*", help="dotted config overrides for our side, e.g. train.precision=bfloat16")
     args = parser.parse_args()
 
     overrides = [f"train.total_steps={args.steps}", "train.progress=false", "wandb.mode=disabled",
                  "train.checkpoint_every=1000000"]  # fmt: skip
     if args.threads is not None:
         overrides.append(f"train.torch_threads={args.threads}")
+    overrides += args.overrides
     cfg = load_config(args.config, overrides)
     threads = cfg.train.torch_threads
     print(f"machine: {os.cpu_count()} cpus, torch {torch.__version__}, {threads} torch thread(s) for both sides "
