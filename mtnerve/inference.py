@@ -30,10 +30,15 @@ class UnsupportedBodyError(ValueError):
     """The checkpoint's model cannot drive this body (e.g. an MLP on a body it was not trained on)."""
 
 
+def _body_key(d: dict) -> tuple:
+    """A body description's structure (everything but its name and file), comparable across runs."""
+    nodes = tuple(tuple(sorted(n.items())) for n in d["nodes"])
+    return (d["root_kind"], nodes, d["obs_dim"], d["act_dim"])
+
+
 def _structure(m: Morphology) -> tuple:
     """What makes two Morphologies the same body for a policy: everything but the name and file."""
-    d = m.describe()
-    return (d["root_kind"], tuple(tuple(n.items()) for n in d["nodes"]), d["obs_dim"], d["act_dim"], m.body_nodes)
+    return (*_body_key(m.describe()), m.body_nodes)
 
 
 @dataclass(eq=False)
@@ -177,12 +182,6 @@ class WeightTransfer:
     loaded: list[str]
     skipped: list[str]
     normalizer: bool
-
-
-def _body_key(d: dict) -> tuple:
-    """A body description's structure (everything but its name and file), comparable across runs."""
-    nodes = tuple(tuple(sorted(n.items())) for n in d["nodes"])
-    return (d["root_kind"], nodes, d["obs_dim"], d["act_dim"])
 
 
 def _task_sources(bodies: list[Morphology], saved: list[dict]) -> list[int | None]:
