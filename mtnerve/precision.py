@@ -21,21 +21,14 @@ import torch
 PRECISIONS = {"float32": "highest", "bfloat16": "medium"}
 
 
-def set_matmul_precision(precision: str) -> str:
-    """Make float32 matmuls run at ``precision`` ("float32" or "bfloat16") process-wide; returns the
-    previous ``torch.get_float32_matmul_precision()`` for ``torch.set_float32_matmul_precision``."""
+@contextmanager
+def matmul_precision(precision: str) -> Iterator[None]:
+    """Within the block, float32 matmuls run at ``precision`` ("float32" or "bfloat16"); the previous
+    process-wide ``torch.get_float32_matmul_precision()`` comes back afterwards, also on an exception."""
     if precision not in PRECISIONS:
         raise ValueError(f"precision must be one of {tuple(PRECISIONS)}, got {precision!r}")
     before = torch.get_float32_matmul_precision()
     torch.set_float32_matmul_precision(PRECISIONS[precision])
-    return before
-
-
-@contextmanager
-def matmul_precision(precision: str) -> Iterator[None]:
-    """Within the block, float32 matmuls run at ``precision``; the previous setting comes back
-    afterwards, also on an exception."""
-    before = set_matmul_precision(precision)
     try:
         yield
     finally:
