@@ -1,0 +1,107 @@
+#!/usr/bin/env python
+"""The PPO update's levers, A/B in one process (variants interleaved, so machine noise hits both).
+
+    python tools/bench_update.py [--config configs/nervenet_multitask.yaml] [--reps 4]
+
+On one fixed batch of random observations (2048 samples per body, the config's model) it times:
+
+- one epoch of ``PPOUpdater.update`` with float32 and with ``train.precision=bfloat16`` matmuls;
+- the rollout's policy forward (2 envs per body) under both precisions;
+- the Adam step with PyTorch's fused kernel and with the per-parameter loop;
+- one epoch at 1 and at 2 torch threads;
+- the update's cost per sample at minibatches of 32, 64 and 128 samples per body.
+
+Prints the median of ``--reps`` interleaved timings each and, last, ``bf16_update_speedup=<f32/bf16>``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import sys
+import time
+
+import torch
+
+from mtnerve.config import load_config
+from mtnerve.models import build_model
+from mtnerve.models.base import gaussian_log_prob
+from mtnerve.ppo.buffer import TaskBatch
+from mtnerve.ppo.ppo import PPOUpdater
+from mtnerve.ppo.rollout import sample_actions, task_morphologies
+from mtnerve.precision import matmul_precision
+
+
+def fixed_batches(policy, bodies, n: int) -> list[TaskBatch]:
+    g = torch.Generator().manual_seed(0)
+    out = []
+    with torch.no_grad():
+        for i, m in enumerate(bodies):
+            obs = torch.randn(n, m.obs_dim, generator=g)
+            res = policy([obs], [i])
+            act = res.mean[0] + 0.5 * torch.randn(n, m.act_dim, generator=g)
+            out.append(TaskBatch(obs, act, gaussian_log_prob(res.mean[0], res.log_std[0], act), res.value[0],
+                                 torch.randn(n, generator=g), torch.randn(n, generator=g)))  # fmt: skip
+    return out
+
+
+def seconds(fn, repeat: int = 1) -> float:
+    t = time.perf_counter()
+    for _ in range(repeat):
+        fn()
+    return (time.perf_counter() - t) / repeat
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--config", default="configs/nervenet_multitask.yaml")
+    parser.add_argument("--reps", type=int, default=4)
+    args = parser.parse_args(argv)
+    torch.set_num_threads(1)
+    cfg = load_config(args.config, ["ppo.epochs=1", "ppo.lr=1e-7"])  # a tiny lr: the weights barely move
+    bodies = task_morphologies(cfg.env, body_nodes=cfg.model.body_nodes)
+    torch.manual_seed(0)
+    policy = build_model(cfg.model, bodies)
+    batches = fixed_batches(policy, bodies, 2048)
+    updater = PPOUpdater(policy, cfg.ppo)
+    updater.start_iteration(0.0)
+    small = [torch.randn(2, m.obs_dim) for m in bodies]
+    tasks = list(range(len(bodies)))
+
+    def forward() -> None:
+        with torch.inference_mode():
+            sample_actions(policy, small, tasks)
+
+    params = list(policy.parameters())
+    for p in params:
+        p.grad = torch.zeros_like(p)
+    adams = {"fused": torch.optim.Adam(params, lr=0.0, fused=True), "loop": torch.optim.Adam(params, lr=0.0, foreach=False)}
+
+    times: dict[str, list[float]] = {}
+    seconds(lambda: updater.update(batches))  # warm-up
+    for _ in range(args.reps):
+        for precision in ("float32", "bfloat16"):
+            with matmul_precision(precision):
+                times.setdefault(f"update epoch, {precision} (s)", []).append(seconds(lambda: updater.update(batches)))
+                times.setdefault(f"rollout forward, {precision} (ms)", []).append(1e3 * seconds(forward, 100))
+        for name, opt in adams.items():
+            times.setdefault(f"Adam step, {name} (ms)", []).append(1e3 * seconds(opt.step, 50))
+        for threads in (1, 2):
+            torch.set_num_threads(threads)
+            times.setdefault(f"update epoch, {threads} thread(s) (s)", []).append(seconds(lambda: updater.update(batches)))
+        torch.set_num_threads(1)
+        for k in (32, 64, 128):
+            updater.cfg.minibatch_size = k * len(bodies)
+            per = seconds(lambda: updater.update(batches)) / (2048 * len(bodies))
+            times.setdefault(f"update per sample, minibatch {k} per body (us)", []).append(1e6 * per)
+        updater.cfg.minibatch_size = cfg.ppo.minibatch_size
+
+    med = {k: statistics.median(v) for k, v in times.items()}
+    for k, v in med.items():
+        print(f"{k:48s} {v:8.3f}")
+    print(f"bf16_update_speedup={med['update epoch, float32 (s)'] / med['update epoch, bfloat16 (s)']:.2f}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
