@@ -29,6 +29,7 @@ import torch
 from torch import Tensor, nn
 
 from mtnerve.graph import GraphBatch, GraphBatchCache, star_edge_types
+from mtnerve.models import kernels
 from mtnerve.models.base import Body, Policy, PolicyOutput
 from mtnerve.models.config import ModelConfig
 from mtnerve.models.layers import POLICY_GAIN, VALUE_GAIN, mlp, ortho_linear
@@ -189,6 +190,15 @@ class GraphNetwork(nn.Module):
         plan = {
             "edges": edges,
             "by_source": by_source,
+            "aggregation": kernels.AggregationPlan(
+                [n[t] * len(self.out_edges[t]) for t in by_source],
+                [v[0].numpy() for v in by_source.values()],
+                [v[1].numpy() for v in by_source.values()],
+                [v[2].numpy() for v in by_source.values()],
+                acc,
+            )
+            if by_source
+            else None,
             "sizes": [n[t] for t in dst_types],
             "n_all": acc,
             "per_type": per_type,
@@ -213,9 +223,11 @@ class GraphNetwork(nn.Module):
         return h
 
     def _forward_fused_gru(self, gb: GraphBatch, h: dict[str, Tensor]) -> dict[str, Tensor]:
-        """The default network (one-Linear messages, GRU updates) with the GRU written out: the
-        gates of ``nn.GRUCell``, with its parameters, in 5 elementwise ops (``nn.GRUCell`` is a
-        longer chain of unfused ops on CPU).
+        """The default network (one-Linear messages, mean/sum aggregation, GRU updates) as three kinds of
+        call per step: the Linear projections (PyTorch matmuls), the message tanh + aggregation of every
+        edge type (:func:`~mtnerve.models.kernels.tanh_aggregate`) and the GRU gates
+        (:func:`~mtnerve.models.kernels.gru_gates`, ``nn.GRUCell``'s math with its parameters); the
+        latter two are fused C++ kernels where they build, else the same function in PyTorch ops.
 
         Not fused: the message Linear and the GRU's ``W_hh`` both read ``h_t``, but one
         ``(2304, 64) @ (64, 384)`` fp32 matmul took as long as two ``(64, 192)`` ones (1.11 vs 2 × 0.55 ms
@@ -225,23 +237,24 @@ class GraphNetwork(nn.Module):
         msg = {t: (self.message[t][0].weight, self.message[t][0].bias) for t in self.message}
         cells = {t: (c.weight_ih, c.bias_ih, c.weight_hh, c.bias_hh) for t, c in self.update.items()}
 
-        def linear(x: Tensor, w: Tensor, b: Tensor) -> Tensor:
-            """``(N, i) → (N, o)``, float32 even under an outer autocast (gates and states stay float32)."""
-            return nn.functional.linear(x, w, b).float()
+        def product(x: Tensor, w: Tensor) -> Tensor:
+            """``x wᵀ``: ``(N, i) → (N, o)`` without bias (the kernels add it), float32 even under an outer autocast."""
+            return nn.functional.linear(x, w).float()
 
         for step in range(self.steps):
             dst_types = self.updated[step]
             plan = self._plan(gb, dst_types)
-            blocks = {t: torch.tanh(linear(h[t], *msg[t])).reshape(-1, d) for t in plan["by_source"]}
-            m = self._sum_messages(blocks, dst_types, plan, h)
+            if plan["edges"]:
+                sources = list(plan["by_source"])
+                products = [product(h[t], msg[t][0]) for t in sources]  # (N_t, |out_edges(t)|·d) each
+                agg = kernels.tanh_aggregate(plan["aggregation"], products, [msg[t][1] for t in sources], d)
+                m = dict(zip(dst_types, agg.split(plan["sizes"])))
+            else:
+                m = {t: torch.zeros_like(h[t]) for t in dst_types}
             new = {}
             for t in dst_types:
                 w_ih, b_ih, w_hh, b_hh = cells[t]
-                gi_rz, gi_n = linear(m[t], w_ih, b_ih).split([2 * d, d], dim=1)
-                gh_rz, gh_n = linear(h[t], w_hh, b_hh).split([2 * d, d], dim=1)
-                r, z = torch.sigmoid_(gi_rz + gh_rz).chunk(2, dim=1)
-                n = torch.tanh_(torch.addcmul(gi_n, r, gh_n))
-                new[t] = torch.lerp(n, h[t], z)  # (1 - z) n + z h, as nn.GRUCell
+                new[t] = kernels.gru_gates(product(m[t], w_ih), product(h[t], w_hh), h[t], b_ih, b_hh)
             h = new
         return h
 
