@@ -37,19 +37,6 @@ def _close(a, b, tol=2e-5):
     assert (a - b).abs().max().item() <= tol * scale
 
 
-@pytest.mark.parametrize("n", [1, 7, 300])
-def test_gru_gates_match_pytorch(cpp, n):
-    g = torch.Generator().manual_seed(n)
-    d = 16
-    inputs = [torch.randn(n, 3 * d, generator=g) * 2, torch.randn(n, 3 * d, generator=g) * 2,
-              torch.randn(n, d, generator=g), torch.randn(3 * d, generator=g), torch.randn(3 * d, generator=g)]  # fmt: skip
-    fused, fused_grads = _grads(lambda x: kernels.gru_gates(*x), inputs)
-    ref, ref_grads = _grads(lambda x: kernels.gru_gates_reference(*x), inputs)
-    _close(fused, ref)
-    for a, b in zip(fused_grads, ref_grads):
-        _close(a, b)
-
-
 def test_gru_gates_reference_is_grucell():
     """The reference (the PyTorch path) is nn.GRUCell with its own parameters."""
     torch.manual_seed(0)
@@ -59,38 +46,62 @@ def test_gru_gates_reference_is_grucell():
     _close(ours, cell(m, h), tol=1e-6)
 
 
-def _random_plan(rng, d):
-    """Two message tables (3 and 1 slots), edges that skip some rows and leave some destinations empty."""
-    nodes, slots, n_dst = [5, 4], [3, 1], 9
+def _random_plan(rng, d, nodes=(5, 4), slots=(3, 1), n_dst=9):
+    """Message tables with the given slots, edges that skip some rows and leave the last destination empty."""
     src, dst, w = [], [], []
-    for k in range(2):
-        rows = nodes[k] * slots[k]
-        e = rng.integers(3, 8)
-        src.append(rng.choice(rows - 2, size=e))  # the last two rows of each table are never read
-        dst.append(rng.integers(0, n_dst - 1, size=e))  # the last destination gets nothing
+    for n, k in zip(nodes, slots):
+        rows = n * k
+        e = int(rng.integers(3, 8))
+        src.append(rng.choice(max(rows - 2, 1), size=e))  # the last two rows of a table are never read
+        dst.append(rng.integers(0, n_dst - 1, size=e))
         w.append(rng.uniform(0.2, 1.0, size=e).astype(np.float32))
-    plan = kernels.AggregationPlan([n * s for n, s in zip(nodes, slots)], src, dst, w, n_dst)
+    plan = kernels.AggregationPlan([n * k for n, k in zip(nodes, slots)], src, dst, w, n_dst)
     g = torch.Generator().manual_seed(int(rng.integers(1 << 30)))
-    tables = [torch.randn(n, s * d, generator=g) for n, s in zip(nodes, slots)]
-    biases = [torch.randn(s * d, generator=g) for s in slots]
+    tables = [torch.randn(n, k * d, generator=g) for n, k in zip(nodes, slots)]
+    biases = [torch.randn(k * d, generator=g) for k in slots]
     return plan, tables, biases
 
 
-@pytest.mark.parametrize("seed", range(3))
-def test_tanh_aggregate_matches_pytorch(cpp, seed):
-    d = 8
-    plan, tables, biases = _random_plan(np.random.default_rng(seed), d)
+# (in_types, sources, dst_types): both types send and are updated; a source that is not updated (the root
+# at NerveNet's last step); an updated type that sends nothing.
+STEPS = [(("a", "b"), ("a", "b"), ("a", "b")), (("a", "b"), ("a", "b"), ("b",)), (("a", "b"), ("a",), ("a", "b"))]
 
-    def run(fn):
-        return lambda x: fn(plan, x[:2], x[2:], d)
 
-    fused, fused_grads = _grads(run(kernels.tanh_aggregate), tables + biases)
-    ref, ref_grads = _grads(run(kernels.tanh_aggregate_reference), tables + biases)
-    _close(fused, ref)
-    assert torch.equal(fused[-1], torch.zeros(d))  # a destination with no incoming edge
-    for a, b in zip(fused_grads, ref_grads):
+@pytest.mark.parametrize("case", range(len(STEPS)))
+@pytest.mark.parametrize("seed", range(2))
+def test_propagation_step_matches_pytorch(cpp, case, seed):
+    """Values and the gradients of every input (states and weights) on both paths; the empty last
+    destination and the never-read message rows exercise the zero cases of the kernels."""
+    in_types, sources, dst_types = STEPS[case]
+    d, nodes, slots = 8, {"a": 5, "b": 4}, {"a": 3, "b": 1}
+    rng = np.random.default_rng(seed)
+    sizes = tuple(nodes[t] for t in dst_types)
+    plan, _, _ = _random_plan(rng, d, [nodes[t] for t in sources], [slots[t] for t in sources], sum(sizes))
+    spec = kernels.StepSpec(in_types, sources, dst_types, sizes, slots, {"a": True, "b": True}, plan)
+    g = torch.Generator().manual_seed(seed)
+    shapes = {"w_msg": lambda t: (slots[t] * d, d), "b_msg": lambda t: (slots[t] * d,), "w_ih": lambda t: (3 * d, d),
+              "b_ih": lambda t: (3 * d,), "w_hh": lambda t: (3 * d, d), "b_hh": lambda t: (3 * d,)}  # fmt: skip
+    names = [(t, k) for t in in_types for k in shapes]
+    inputs = [torch.randn(nodes[t], d, generator=g) for t in in_types]
+    inputs += [torch.randn(*shapes[k](t), generator=g) * 0.5 for t, k in names]
+
+    def run(mode):
+        kernels.set_kernels(mode)
+        leaves = [x.clone().requires_grad_() for x in inputs]
+        weights = {t: {} for t in in_types}
+        for (t, k), x in zip(names, leaves[len(in_types) :]):
+            weights[t][k] = x
+        out = kernels.propagation_step(spec, dict(zip(in_types, leaves)), weights, d)
+        loss = sum((out[t] * torch.linspace(-1, 1, out[t].numel()).reshape(out[t].shape)).sum() for t in dst_types)
+        loss.backward()
+        return [out[t].detach() for t in dst_types], [x.grad for x in leaves]
+
+    fused, fused_grads = run("cpp")
+    ref, ref_grads = run("torch")
+    for a, b in zip(fused, ref):
         _close(a, b)
-    assert torch.equal(fused_grads[0][-1, -d:], torch.zeros(d))  # a row no edge reads
+    for x, a, b in zip(inputs, fused_grads, ref_grads):  # an unused weight: None on one path, zeros on the other
+        _close(torch.zeros_like(x) if a is None else a, torch.zeros_like(x) if b is None else b)
 
 
 def test_tanh_aggregate_reference_against_a_loop():
@@ -106,13 +117,13 @@ def test_tanh_aggregate_reference_against_a_loop():
 
 
 def test_bad_plans_and_tables_are_refused():
-    with pytest.raises(ValueError, match="outside the message tables"):
+    with pytest.raises(ValueError, match="outside its message table"):
         kernels.AggregationPlan([4], [np.array([4])], [np.array([0])], [np.ones(1, np.float32)], 2)
     with pytest.raises(ValueError, match="outside the output"):
         kernels.AggregationPlan([4], [np.array([0])], [np.array([2])], [np.ones(1, np.float32)], 2)
     plan = kernels.AggregationPlan([4], [np.array([0])], [np.array([1])], [np.ones(1, np.float32)], 2)
     with pytest.raises(ValueError, match="the plan has"):
-        kernels.tanh_aggregate(plan, [torch.zeros(3, 8)], [torch.zeros(8)], 8)
+        kernels.tanh_aggregate_reference(plan, [torch.zeros(3, 8)], [torch.zeros(8)], 8)
 
 
 def test_nervenet_loss_and_gradients_equal_on_both_paths(cpp):
@@ -154,3 +165,19 @@ def test_unknown_mode_and_a_failed_build_are_clear_errors(monkeypatch, tmp_path)
     with pytest.warns(UserWarning, match="using PyTorch ops"):
         assert kernels.extension() is None
     assert kernels.kernels_mode() == "torch"  # auto stops trying after one failure
+
+
+def test_a_non_finite_observation_stays_non_finite(cpp):
+    """The run's NaN guard (ppo.NonFiniteError) sees through the kernels, built with -ffast-math: a NaN
+    in one sample's observation makes that sample's actions NaN, on both paths alike."""
+    bodies = [Morphology.from_xml(WALKER_SPECS["Hopper"].xml_path, name="Hopper")]
+    policy = build_model(ModelConfig(kind="nervenet", hidden=16), bodies)
+    obs = torch.zeros(2, bodies[0].obs_dim)
+    obs[0, 0] = float("nan")
+    finite = {}
+    for mode in ("cpp", "torch"):
+        kernels.set_kernels(mode)
+        with torch.no_grad():
+            finite[mode] = torch.isfinite(policy([obs], [0]).mean[0])
+    assert not finite["cpp"][0].any() and finite["cpp"][1].all()
+    assert torch.equal(finite["cpp"], finite["torch"])

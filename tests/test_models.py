@@ -15,6 +15,7 @@ import torch
 
 from mtnerve.models import ModelConfig, build_model, gaussian_entropy, gaussian_log_prob
 from mtnerve.morphology import Morphology
+from mtnerve.walkers import WALKER_SPECS
 
 ASSETS = Path(gymnasium.__file__).parent / "envs/mujoco/assets"
 TOL = 1e-5
@@ -352,3 +353,31 @@ def test_forward_under_an_outer_bfloat16_autocast_returns_float32(train_bodies):
     for a, b in zip(ref.mean + ref.value, out.mean + out.value):
         assert b.dtype == torch.float32
         torch.testing.assert_close(b, a, rtol=0, atol=BF16_TOL)
+
+
+def test_max_aggregation_takes_the_elementwise_maximum_of_incoming_messages():
+    """aggregation='max' against the definition, node by node (Wolf: the root has several children).
+    The fused GRU path sums messages, so it must not be taken for max (it once was)."""
+    body = Morphology.from_xml(WALKER_SPECS["Wolf"].xml_path, name="Wolf")
+    torch.manual_seed(0)
+    model = build_model(ModelConfig(aggregation="max", hidden=8, propagation_steps=2), [body])
+    net = model.policy_net
+    gb = model.cache.get([(body, 1)])
+    x = gb.node_features([torch.randn(1, body.obs_dim)])
+    with torch.no_grad():
+        got = net(gb, x)["joint"]
+        h = {t: net.input[t](x[t]) for t in net.node_types}
+        for step in range(net.steps):
+            new = {}
+            for t in net.updated[step]:
+                m = torch.zeros_like(h[t])
+                for et in (et for et in net.edge_types if et[2] == t):
+                    s = et[0]
+                    msgs = net.message[s](h[s]).reshape(h[s].shape[0], -1, net.d)[:, net.out_edges[s].index(et)]
+                    src, dst = body.edge_index(et)
+                    for v in range(h[t].shape[0]):
+                        if (dst == v).any():
+                            m[v] += msgs[torch.from_numpy(src[dst == v])].max(0).values
+                new[t] = net.update[t](m, h[t])
+            h = new
+    torch.testing.assert_close(got, h["joint"])

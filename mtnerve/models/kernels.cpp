@@ -1,21 +1,25 @@
 // Fused CPU kernels for NerveNet's propagation step (built on first use by mtnerve/models/kernels.py).
 //
-// Two pieces of one propagation step that PyTorch runs as chains of small, memory-bound ops:
+// One step reads, per node type t, one projection table G_t = h_t W_t^T of shape (N_t, K_t), where W_t stacks
+// the message Linear of t's outgoing edge types (k_t slots of width d, first) and the GRU's W_hh (3d, after);
+// no bias is added by the matmul (the kernels add it, so the (N, K) output is never pre-filled with it).
 //
-//  1. GRU gates. Given the two projections without bias, gi = m W_ih^T and gh = h W_hh^T, both (N, 3d) in
-//     nn.GRUCell's [r | z | n] order, and the biases b_ih, b_hh (3d):  r, z = sigmoid(gi_rz + b_ih_rz +
-//     gh_rz + b_hh_rz);  n = tanh(gi_n + b_in + r * (gh_n + b_hn));  h' = (1 - z) n + z h. The biases are
-//     added here rather than by addmm, which first copies the broadcast bias into its (N, 3d) output.  Forward and backward are each one pass over the rows (eager PyTorch: about
-//     ten ops forward, twenty backward, each a full pass, plus the concatenations of the slices' grads).
+//  1. Message aggregation with the message bias and nonlinearity folded in:
+//       out[v] = sum_e w_e tanh(P[src_e] + b_slot)
+//     over the incoming edges e of v (CSR by destination), where P's rows are the d-wide slots of the message
+//     columns of the tables (row r of table s: node r / k_s, slot r % k_s). The backward walks the edges by
+//     source row (the transposed CSR), so every gradient row is written by one thread, with no atomics and no
+//     zero-filled scatter target: dP[u] = (1 - tanh(P[u] + b)^2) * sum_e w_e g[dst_e]; rows no edge reads get 0.
 //
-//  2. Message aggregation with the message bias and nonlinearity folded in: out[v] = sum_e w_e tanh(P[src_e] + b)
-//     over the incoming edges e of v (CSR by destination), where P holds the message Linear's product without
-//     bias, one row of width d per (source node, outgoing edge type), and b that edge type's slice of the bias. The backward walks the edges by source
-//     row (the transposed CSR), so every gradient row is written by one thread, with no atomics and no
-//     zero-filled scatter target: dP[u] = (1 - tanh(P[u] + b)^2) * sum_e w_e g[dst_e]. Rows no edge reads get 0.
-//     (Bias gradients are column sums of the returned gradients, taken by the caller.)
+//  2. GRU gates, nn.GRUCell's [r | z | n] order, from gi = m W_ih^T (N, 3d) and gh = the W_hh columns of G:
+//       r, z = sigmoid(gi_rz + b_ih_rz + gh_rz + b_hh_rz);  n = tanh(gi_n + b_in + r * (gh_n + b_hn));
+//       h' = (1 - z) n + z h.
+//     The backward writes d(gh) straight into the W_hh columns of dG.
 //
-// float32, contiguous, CPU only (kernels.py checks and falls back to PyTorch otherwise).
+// Each is one pass over its rows forward and one backward (eager PyTorch: about ten ops forward and twenty
+// backward, each a full pass, plus the slices' concatenations). Bias gradients are summed in fixed row blocks
+// and then in block order, so results do not depend on the thread count. float32, contiguous, CPU only
+// (kernels.py checks and falls back to PyTorch otherwise).
 
 #include <torch/extension.h>
 
@@ -26,6 +30,8 @@
 
 namespace {
 
+constexpr int64_t kBlock = 256;  // rows per block of the bias-gradient sums
+
 inline float sigmoid(float x) { return 1.f / (1.f + std::exp(-x)); }
 
 void check(const torch::Tensor& t, const char* name) {
@@ -34,29 +40,41 @@ void check(const torch::Tensor& t, const char* name) {
   TORCH_CHECK(t.is_contiguous(), name, " must be contiguous");
 }
 
+void check_index(const torch::Tensor& t, const char* name) {
+  TORCH_CHECK(t.device().is_cpu() && t.scalar_type() == torch::kInt64 && t.is_contiguous(), name,
+              " must be a contiguous int64 CPU tensor");
+}
+
+// Sum the per-block partial sums (n_blocks, width) in block order into (width,).
+torch::Tensor reduce_blocks(const std::vector<float>& partial, int64_t n_blocks, int64_t width,
+                            const torch::TensorOptions& options) {
+  auto out = torch::zeros({width}, options);
+  float* o = out.data_ptr<float>();
+  for (int64_t b = 0; b < n_blocks; ++b)
+    for (int64_t j = 0; j < width; ++j) o[j] += partial[b * width + j];
+  return out;
+}
+
 // ------------------------------------------------------------------------------------------ GRU gates
-std::vector<torch::Tensor> gru_gates_forward(const torch::Tensor& gi, const torch::Tensor& gh, const torch::Tensor& h,
-                                             const torch::Tensor& b_ih, const torch::Tensor& b_hh) {
-  check(gi, "gi"), check(gh, "gh"), check(h, "h"), check(b_ih, "b_ih"), check(b_hh, "b_hh");
-  const int64_t N = h.size(0), d = h.size(1);
+// gi (N, 3d); G (N, K) holds gh in columns [col, col + 3d); h (N, d); b_ih, b_hh (3d) → {h', rz (N, 2d), n (N, d)}.
+std::vector<torch::Tensor> gru_gates_forward(const torch::Tensor& gi, const torch::Tensor& G, int64_t col,
+                                             const torch::Tensor& h, const torch::Tensor& b_ih,
+                                             const torch::Tensor& b_hh) {
+  check(gi, "gi"), check(G, "G"), check(h, "h"), check(b_ih, "b_ih"), check(b_hh, "b_hh");
+  const int64_t N = h.size(0), d = h.size(1), K = G.size(1);
   TORCH_CHECK(gi.dim() == 2 && gi.size(0) == N && gi.size(1) == 3 * d, "gi must be (N, 3d)");
-  TORCH_CHECK(gh.sizes() == gi.sizes(), "gh must be (N, 3d)");
+  TORCH_CHECK(G.dim() == 2 && G.size(0) == N && col >= 0 && col + 3 * d <= K, "G must hold gh in [col, col + 3d)");
   TORCH_CHECK(b_ih.numel() == 3 * d && b_hh.numel() == 3 * d, "biases must have 3d entries");
-  const float* BI = b_ih.data_ptr<float>();
-  const float* BH = b_hh.data_ptr<float>();
   auto out = torch::empty_like(h);
   auto rz = torch::empty({N, 2 * d}, h.options());
   auto nn = torch::empty_like(h);
-  const float* GI = gi.data_ptr<float>();
-  const float* GH = gh.data_ptr<float>();
-  const float* H = h.data_ptr<float>();
-  float* O = out.data_ptr<float>();
-  float* RZ = rz.data_ptr<float>();
-  float* NN = nn.data_ptr<float>();
+  const float *GI = gi.data_ptr<float>(), *GH = G.data_ptr<float>() + col, *H = h.data_ptr<float>();
+  const float *BI = b_ih.data_ptr<float>(), *BH = b_hh.data_ptr<float>();
+  float *O = out.data_ptr<float>(), *RZ = rz.data_ptr<float>(), *NN = nn.data_ptr<float>();
   at::parallel_for(0, N, 128, [&](int64_t begin, int64_t end) {
     for (int64_t i = begin; i < end; ++i) {
       const float* gi_ = GI + i * 3 * d;
-      const float* gh_ = GH + i * 3 * d;
+      const float* gh_ = GH + i * K;
       const float* h_ = H + i * d;
       float* rz_ = RZ + i * 2 * d;
       float* n_ = NN + i * d;
@@ -74,95 +92,108 @@ std::vector<torch::Tensor> gru_gates_forward(const torch::Tensor& gi, const torc
   return {out, rz, nn};
 }
 
-// grad (N, d) of h' → {dgi (N, 3d), dgh (N, 3d), dh (N, d)}; dh is only the direct path z * grad. The
-// biases' gradients are the column sums of dgi and dgh.
-std::vector<torch::Tensor> gru_gates_backward(const torch::Tensor& grad, const torch::Tensor& gh, const torch::Tensor& h,
-                                              const torch::Tensor& rz, const torch::Tensor& nn, const torch::Tensor& b_hh) {
-  check(grad, "grad"), check(gh, "gh"), check(h, "h"), check(rz, "rz"), check(nn, "n"), check(b_hh, "b_hh");
-  const int64_t N = h.size(0), d = h.size(1);
+// grad (N, d) of h' → writes d(gh) into dG[:, col:col + 3d]; returns {dgi (N, 3d), dh (N, d), db_ih, db_hh},
+// where dh is only the direct path z * grad.
+std::vector<torch::Tensor> gru_gates_backward(const torch::Tensor& grad, const torch::Tensor& G, int64_t col,
+                                              const torch::Tensor& h, const torch::Tensor& rz, const torch::Tensor& nn,
+                                              const torch::Tensor& b_hh, torch::Tensor dG) {
+  check(grad, "grad"), check(G, "G"), check(h, "h"), check(rz, "rz"), check(nn, "n"), check(b_hh, "b_hh");
+  check(dG, "dG");
+  const int64_t N = h.size(0), d = h.size(1), K = G.size(1);
   TORCH_CHECK(grad.sizes() == h.sizes() && nn.sizes() == h.sizes(), "grad and n must be shaped like h");
-  TORCH_CHECK(gh.dim() == 2 && gh.size(0) == N && gh.size(1) == 3 * d && rz.size(1) == 2 * d, "gh (N, 3d), rz (N, 2d)");
+  TORCH_CHECK(rz.size(0) == N && rz.size(1) == 2 * d, "rz must be (N, 2d)");
+  TORCH_CHECK(dG.sizes() == G.sizes() && col >= 0 && col + 3 * d <= K, "dG must be shaped like G");
   auto dgi = torch::empty({N, 3 * d}, h.options());
-  auto dgh = torch::empty({N, 3 * d}, h.options());
   auto dh = torch::empty_like(h);
-  const float* G = grad.data_ptr<float>();
-  const float* GH = gh.data_ptr<float>();
-  const float* H = h.data_ptr<float>();
-  const float* RZ = rz.data_ptr<float>();
-  const float* NN = nn.data_ptr<float>();
-  const float* BHN = b_hh.data_ptr<float>() + 2 * d;
-  float* DGI = dgi.data_ptr<float>();
-  float* DGH = dgh.data_ptr<float>();
-  float* DH = dh.data_ptr<float>();
-  at::parallel_for(0, N, 128, [&](int64_t begin, int64_t end) {
-    for (int64_t i = begin; i < end; ++i) {
-      const float* g_ = G + i * d;
-      const float* ghn = GH + i * 3 * d + 2 * d;
-      const float* h_ = H + i * d;
-      const float* r_ = RZ + i * 2 * d;
-      const float* z_ = r_ + d;
-      const float* n_ = NN + i * d;
-      float* dgi_ = DGI + i * 3 * d;
-      float* dgh_ = DGH + i * 3 * d;
-      float* dh_ = DH + i * d;
+  const int64_t n_blocks = (N + kBlock - 1) / kBlock;
+  std::vector<float> partial(n_blocks * 4 * d, 0.f);  // per block: db_ih (3d) then db_hn (d)
+  const float *G_ = grad.data_ptr<float>(), *GHN = G.data_ptr<float>() + col + 2 * d, *H = h.data_ptr<float>();
+  const float *RZ = rz.data_ptr<float>(), *NN = nn.data_ptr<float>(), *BHN = b_hh.data_ptr<float>() + 2 * d;
+  float *DGI = dgi.data_ptr<float>(), *DGH = dG.data_ptr<float>() + col, *DH = dh.data_ptr<float>();
+  at::parallel_for(0, n_blocks, 1, [&](int64_t b0, int64_t b1) {
+    for (int64_t blk = b0; blk < b1; ++blk) {
+      float* acc = partial.data() + blk * 4 * d;
+      for (int64_t i = blk * kBlock; i < std::min(N, (blk + 1) * kBlock); ++i) {
+        const float* g_ = G_ + i * d;
+        const float* ghn = GHN + i * K;
+        const float* h_ = H + i * d;
+        const float* r_ = RZ + i * 2 * d;
+        const float* z_ = r_ + d;
+        const float* n_ = NN + i * d;
+        float* dgi_ = DGI + i * 3 * d;
+        float* dgh_ = DGH + i * K;
+        float* dh_ = DH + i * d;
 #pragma omp simd
-      for (int64_t j = 0; j < d; ++j) {
-        const float g = g_[j], r = r_[j], z = z_[j], n = n_[j];
-        const float dn = g * (1.f - z) * (1.f - n * n);  // d/d(gi_n), the tanh's pre-activation
-        const float dz = g * (h_[j] - n) * z * (1.f - z);
-        const float dr = dn * (ghn[j] + BHN[j]) * r * (1.f - r);
-        dgi_[j] = dr;
-        dgh_[j] = dr;
-        dgi_[d + j] = dz;
-        dgh_[d + j] = dz;
-        dgi_[2 * d + j] = dn;
-        dgh_[2 * d + j] = dn * r;
-        dh_[j] = g * z;
+        for (int64_t j = 0; j < d; ++j) {
+          const float g = g_[j], r = r_[j], z = z_[j], n = n_[j];
+          const float dn = g * (1.f - z) * (1.f - n * n);  // d/d(gi_n + b_in), the tanh's pre-activation
+          const float dz = g * (h_[j] - n) * z * (1.f - z);
+          const float dr = dn * (ghn[j] + BHN[j]) * r * (1.f - r);
+          dgi_[j] = dr;
+          dgh_[j] = dr;
+          dgi_[d + j] = dz;
+          dgh_[d + j] = dz;
+          dgi_[2 * d + j] = dn;
+          dgh_[2 * d + j] = dn * r;
+          dh_[j] = g * z;
+          acc[j] += dr;
+          acc[d + j] += dz;
+          acc[2 * d + j] += dn;
+          acc[3 * d + j] += dn * r;
+        }
       }
     }
   });
-  return {dgi, dgh, dh};
+  auto sums = reduce_blocks(partial, n_blocks, 4 * d, h.options());
+  auto db_ih = sums.slice(0, 0, 3 * d).clone();
+  auto db_hh = torch::cat({sums.slice(0, 0, 2 * d), sums.slice(0, 3 * d, 4 * d)});  // r, z as db_ih; n its own
+  return {dgi, dh, db_ih, db_hh};
 }
 
 // ------------------------------------------------------------------------------------------ aggregation
-// Row u of the concatenation of `sources` (each viewed as rows of width d): the source whose row range holds u.
-// Source s is (N_s, K_s) with K_s = k_s * d (k_s edge types); its bias has K_s entries, and row r of width d
-// uses the bias slice (r % k_s) * d.
+// The message rows of the tables: table s is (N_s, K_s); its first k_s * d columns are k_s slots of width d.
+// Flat row u (over all tables in order) → table s, local row r = node * k_s + slot.
 struct Rows {
   std::vector<const float*> base, bias;
-  std::vector<int64_t> start;  // first global row of each source, plus the total at the end
-  std::vector<int64_t> slots;  // k_s
+  std::vector<int64_t> start, slots, ld, bias_start;  // start and bias_start end with the totals
 
-  Rows(const std::vector<torch::Tensor>& sources, const std::vector<torch::Tensor>& biases, int64_t d) {
-    TORCH_CHECK(sources.size() == biases.size(), "one bias per message table");
-    int64_t acc = 0;
-    for (size_t s = 0; s < sources.size(); ++s) {
-      check(sources[s], "message products"), check(biases[s], "message bias");
-      TORCH_CHECK(sources[s].dim() == 2 && sources[s].size(1) % d == 0, "message tables must be (N, k*d)");
-      TORCH_CHECK(biases[s].numel() == sources[s].size(1), "a message bias must match its table's width");
-      base.push_back(sources[s].data_ptr<float>());
+  Rows(const std::vector<torch::Tensor>& tables, const std::vector<int64_t>& k, const std::vector<torch::Tensor>& biases,
+       int64_t d) {
+    TORCH_CHECK(tables.size() == k.size() && tables.size() == biases.size(), "one slot count and bias per table");
+    int64_t acc = 0, bacc = 0;
+    for (size_t s = 0; s < tables.size(); ++s) {
+      check(tables[s], "projection table"), check(biases[s], "message bias");
+      TORCH_CHECK(tables[s].dim() == 2 && k[s] >= 0 && k[s] * d <= tables[s].size(1),
+                  "a projection table must hold k * d message columns first");
+      TORCH_CHECK(biases[s].numel() == k[s] * d, "a message bias must have k * d entries");
+      base.push_back(tables[s].data_ptr<float>());
       bias.push_back(biases[s].data_ptr<float>());
-      slots.push_back(sources[s].size(1) / d);
+      slots.push_back(k[s]);
+      ld.push_back(tables[s].size(1));
       start.push_back(acc);
-      acc += sources[s].numel() / d;
+      bias_start.push_back(bacc);
+      acc += tables[s].size(0) * k[s];
+      bacc += k[s] * d;
     }
     start.push_back(acc);
+    bias_start.push_back(bacc);
   }
-  const float* bias_of(int s, int64_t local, int64_t d) const { return bias[s] + (local % slots[s]) * d; }
   int64_t total() const { return start.back(); }
   int source_of(int64_t u) const {
     int s = 0;
     while (u >= start[s + 1]) ++s;
     return s;
   }
+  // Offset of row r of table s inside the table, and of its bias slot.
+  int64_t offset(int s, int64_t r, int64_t d) const { return (r / slots[s]) * ld[s] + (r % slots[s]) * d; }
+  int64_t bias_offset(int s, int64_t r, int64_t d) const { return (r % slots[s]) * d; }
 };
 
-torch::Tensor tanh_aggregate_forward(const std::vector<torch::Tensor>& sources, const std::vector<torch::Tensor>& biases,
-                                     const torch::Tensor& indptr, const torch::Tensor& src, const torch::Tensor& weight,
-                                     int64_t d) {
-  TORCH_CHECK(indptr.scalar_type() == torch::kInt64 && src.scalar_type() == torch::kInt64, "indices must be int64");
-  check(weight, "weight");
-  const Rows rows(sources, biases, d);
+torch::Tensor tanh_aggregate_forward(const std::vector<torch::Tensor>& tables, const std::vector<int64_t>& k,
+                                     const std::vector<torch::Tensor>& biases, const torch::Tensor& indptr,
+                                     const torch::Tensor& src, const torch::Tensor& weight, int64_t d) {
+  check_index(indptr, "indptr"), check_index(src, "src"), check(weight, "weight");
+  const Rows rows(tables, k, biases, d);
   const int64_t n_dst = indptr.numel() - 1;
   auto out = torch::empty({n_dst, d}, weight.options());
   const int64_t* IP = indptr.data_ptr<int64_t>();
@@ -178,11 +209,10 @@ torch::Tensor tanh_aggregate_forward(const std::vector<torch::Tensor>& sources, 
 #pragma omp simd
       for (int64_t j = 0; j < d; ++j) o[j] = 0.f;
       for (int64_t e = IP[v]; e < IP[v + 1]; ++e) {
-        const int64_t u = S[e];
-        const int s = rows.source_of(u);
-        const int64_t local = u - rows.start[s];
-        const float* p = rows.base[s] + local * d;
-        const float* b = rows.bias_of(s, local, d);
+        const int s = rows.source_of(S[e]);
+        const int64_t r = S[e] - rows.start[s];
+        const float* p = rows.base[s] + rows.offset(s, r, d);
+        const float* b = rows.bias[s] + rows.bias_offset(s, r, d);
         const float w = W[e];
 #pragma omp simd
         for (int64_t j = 0; j < d; ++j) o[j] += w * std::tanh(p[j] + b[j]);
@@ -192,21 +222,23 @@ torch::Tensor tanh_aggregate_forward(const std::vector<torch::Tensor>& sources, 
   return out;
 }
 
-// grad (n_dst, d) → the gradient of every source, shaped like it.
-std::vector<torch::Tensor> tanh_aggregate_backward(const std::vector<torch::Tensor>& sources,
+// grad (n_dst, d) → writes each message row's gradient into the message columns of grads[s] (shaped like
+// tables[s]); returns the message biases' gradients, one (k_s * d,) per table.
+std::vector<torch::Tensor> tanh_aggregate_backward(const std::vector<torch::Tensor>& tables, const std::vector<int64_t>& k,
                                                    const std::vector<torch::Tensor>& biases, const torch::Tensor& grad,
                                                    const torch::Tensor& indptr_t, const torch::Tensor& dst,
-                                                   const torch::Tensor& weight_t, int64_t d) {
-  check(grad, "grad"), check(weight_t, "weight");
-  TORCH_CHECK(indptr_t.scalar_type() == torch::kInt64 && dst.scalar_type() == torch::kInt64, "indices must be int64");
-  const Rows rows(sources, biases, d);
-  TORCH_CHECK(indptr_t.numel() == rows.total() + 1, "transposed CSR must have one row per message row");
-  std::vector<torch::Tensor> grads;
+                                                   const torch::Tensor& weight_t, int64_t d,
+                                                   const std::vector<torch::Tensor>& grads) {
+  check(grad, "grad"), check(weight_t, "weight"), check_index(indptr_t, "indptr"), check_index(dst, "dst");
+  const Rows rows(tables, k, biases, d);
+  TORCH_CHECK(grads.size() == tables.size(), "one gradient table per table");
   std::vector<float*> gbase;
-  for (const auto& s : sources) {
-    grads.push_back(torch::empty_like(s));
-    gbase.push_back(grads.back().data_ptr<float>());
+  for (size_t s = 0; s < tables.size(); ++s) {
+    check(grads[s], "gradient table");
+    TORCH_CHECK(grads[s].sizes() == tables[s].sizes(), "a gradient table must be shaped like its table");
+    gbase.push_back(grads[s].data_ptr<float>());
   }
+  TORCH_CHECK(indptr_t.numel() == rows.total() + 1, "transposed CSR must have one row per message row");
   const int64_t* IP = indptr_t.data_ptr<int64_t>();
   const int64_t* D = dst.data_ptr<int64_t>();
   const float* W = weight_t.data_ptr<float>();
@@ -216,43 +248,57 @@ std::vector<torch::Tensor> tanh_aggregate_backward(const std::vector<torch::Tens
   TORCH_CHECK(IP[0] == 0 && IP[rows.total()] == dst.numel() && weight_t.numel() == dst.numel(), "malformed CSR");
   for (int64_t e = 0; e < dst.numel(); ++e)
     TORCH_CHECK(D[e] >= 0 && D[e] < n_dst, "destination index ", D[e], " out of range");
-  at::parallel_for(0, rows.total(), 256, [&](int64_t begin, int64_t end) {
-    std::vector<float> acc(d);
-    for (int64_t u = begin; u < end; ++u) {
-      const int s = rows.source_of(u);
-      const int64_t local = u - rows.start[s];
-      float* out = gbase[s] + local * d;
-      if (IP[u] == IP[u + 1]) {
+  const int64_t width = rows.bias_start.back();
+  const int64_t n_blocks = (rows.total() + kBlock - 1) / kBlock;
+  std::vector<float> partial(n_blocks * width, 0.f);
+  at::parallel_for(0, n_blocks, 1, [&](int64_t b0, int64_t b1) {
+    std::vector<float> a(d);
+    for (int64_t blk = b0; blk < b1; ++blk) {
+      float* acc = partial.data() + blk * width;
+      for (int64_t u = blk * kBlock; u < std::min(rows.total(), (blk + 1) * kBlock); ++u) {
+        const int s = rows.source_of(u);
+        const int64_t r = u - rows.start[s];
+        float* out = gbase[s] + rows.offset(s, r, d);
+        if (IP[u] == IP[u + 1]) {
 #pragma omp simd
-        for (int64_t j = 0; j < d; ++j) out[j] = 0.f;
-        continue;
-      }
-      float* a = acc.data();
+          for (int64_t j = 0; j < d; ++j) out[j] = 0.f;
+          continue;
+        }
 #pragma omp simd
-      for (int64_t j = 0; j < d; ++j) a[j] = 0.f;
-      for (int64_t e = IP[u]; e < IP[u + 1]; ++e) {
-        const float* g = G + D[e] * d;
-        const float w = W[e];
+        for (int64_t j = 0; j < d; ++j) a[j] = 0.f;
+        for (int64_t e = IP[u]; e < IP[u + 1]; ++e) {
+          const float* g = G + D[e] * d;
+          const float w = W[e];
 #pragma omp simd
-        for (int64_t j = 0; j < d; ++j) a[j] += w * g[j];
-      }
-      const float* p = rows.base[s] + local * d;
-      const float* b = rows.bias_of(s, local, d);
+          for (int64_t j = 0; j < d; ++j) a[j] += w * g[j];
+        }
+        const float* p = rows.base[s] + rows.offset(s, r, d);
+        const float* b = rows.bias[s] + rows.bias_offset(s, r, d);
+        float* bacc = acc + rows.bias_start[s] + rows.bias_offset(s, r, d);
 #pragma omp simd
-      for (int64_t j = 0; j < d; ++j) {
-        const float t = std::tanh(p[j] + b[j]);
-        out[j] = a[j] * (1.f - t * t);
+        for (int64_t j = 0; j < d; ++j) {
+          const float t = std::tanh(p[j] + b[j]);
+          const float dp = a[j] * (1.f - t * t);
+          out[j] = dp;
+          bacc[j] += dp;
+        }
       }
     }
   });
-  return grads;
+  auto sums = reduce_blocks(partial, n_blocks, width, grad.options());
+  std::vector<torch::Tensor> bias_grads;
+  for (size_t s = 0; s < tables.size(); ++s)
+    bias_grads.push_back(sums.slice(0, rows.bias_start[s], rows.bias_start[s + 1]).clone());
+  return bias_grads;
 }
 
 }  // namespace
 
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
-  m.def("gru_gates_forward", &gru_gates_forward, "GRU gates: (gi, gh, h, b_ih, b_hh) -> (h_new, rz, n)");
-  m.def("gru_gates_backward", &gru_gates_backward, "GRU gates backward: (grad, gh, h, rz, n, b_hh) -> (dgi, dgh, dh)");
+  m.def("gru_gates_forward", &gru_gates_forward, "GRU gates: (gi, G, col, h, b_ih, b_hh) -> (h_new, rz, n)");
+  m.def("gru_gates_backward", &gru_gates_backward,
+        "GRU gates backward: (grad, G, col, h, rz, n, b_hh, dG) -> (dgi, dh, db_ih, db_hh); writes dG[:, col:col+3d]");
   m.def("tanh_aggregate_forward", &tanh_aggregate_forward, "sum_e w_e tanh(P[src_e] + b) per destination (CSR)");
-  m.def("tanh_aggregate_backward", &tanh_aggregate_backward, "gradient of tanh_aggregate_forward per source");
+  m.def("tanh_aggregate_backward", &tanh_aggregate_backward,
+        "gradient of tanh_aggregate_forward: writes the message columns of grads, returns the bias gradients");
 }

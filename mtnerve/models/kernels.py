@@ -1,16 +1,18 @@
-"""Fused CPU kernels for NerveNet's propagation step, with their plain-PyTorch equivalents.
+"""NerveNet's default propagation step, fused in C++ for the CPU, with its plain-PyTorch equivalent.
 
-The default NerveNet step (one-Linear messages, mean/sum aggregation, GRU updates) spends most of
-its PPO-update time not in matmuls but in chains of small elementwise ops, each a full pass over a
+The default step (one-Linear tanh messages, mean/sum aggregation, GRU updates) spent most of its
+PPO-update time not in matmuls but in chains of small elementwise ops, each a full pass over a
 ``(nodes, 3·64)`` tensor, and in the slices, concatenations and zero-filled scatter targets of their
-backward. Two C++ kernels (``kernels.cpp``) do those parts in one pass each, forward and backward:
+backward. :func:`propagation_step` runs a step as one matmul per node type for its message and
+``W_hh`` projections together, one per updated type for ``W_ih``, and two C++ kernels
+(``kernels.cpp``), each one pass forward and one backward, under a hand-written backward:
 
-- :func:`gru_gates`: ``nn.GRUCell``'s gates from its two projections ``gi``, ``gh``;
-- :func:`tanh_aggregate`: ``Σ_e w_e tanh(P[src_e])`` per destination node — the message
-  nonlinearity and the mean/sum aggregation of every edge type, over a fixed CSR plan.
+- the message bias, tanh and the mean/sum aggregation of every edge type over a fixed CSR plan
+  (:class:`AggregationPlan`, both directions, so no atomics and no scatter target);
+- ``nn.GRUCell``'s gates and biases, writing their gradients straight into the projection's.
 
 The matmuls stay with PyTorch (oneDNN), so ``train.precision=bfloat16`` still applies to them.
-``tools/bench_update.py`` measures the gain.
+``tools/bench_update.py`` measures the gain against the PyTorch path.
 
 The kernels are compiled on first use with ``torch.utils.cpp_extension`` (g++ and ninja, about
 30 s once; cached in ``~/.cache/torch_extensions``), with ``-march=native`` and a build name keyed to
@@ -33,6 +35,7 @@ import sys
 import sysconfig
 import warnings
 from collections.abc import Sequence
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -96,7 +99,8 @@ def extension():
             _ext = load(
                 name=f"mtnerve_kernels_{_cpu_tag()}",
                 sources=[str(_SOURCE)],
-                # -ffast-math lets GCC call glibc's vector expf/tanhf; inf and NaN still propagate (no finite-math assumption is relied on).
+                # -ffast-math lets GCC call glibc's vector expf/tanhf. The kernels test no value for NaN or inf,
+                # so a non-finite input still gives a non-finite output (tests/test_kernels.py checks it).
                 extra_cflags=["-O3", "-march=native", "-ffast-math", "-fopenmp"],
                 extra_ldflags=["-fopenmp"],
                 verbose=False,
@@ -115,7 +119,7 @@ def _fast(*tensors: Tensor) -> bool:
     return all(t.device.type == "cpu" and t.dtype == torch.float32 for t in tensors) and extension() is not None
 
 
-# ---------------------------------------------------------------------- GRU gates
+# ---------------------------------------------------------------------- the PyTorch path
 def gru_gates_reference(gi: Tensor, gh: Tensor, h: Tensor, b_ih: Tensor, b_hh: Tensor) -> Tensor:
     """``nn.GRUCell``'s update from its bias-free projections ``gi = m W_ihᵀ``, ``gh = h W_hhᵀ`` ``(N, 3d)``
     ([r | z | n]), the state ``h`` ``(N, d)`` and the biases ``(3d,)`` → ``(N, d)``."""
@@ -127,48 +131,26 @@ def gru_gates_reference(gi: Tensor, gh: Tensor, h: Tensor, b_ih: Tensor, b_hh: T
     return torch.lerp(n, h, z)  # (1 - z) n + z h
 
 
-class _GRUGates(torch.autograd.Function):
-    @staticmethod
-    def forward(ctx, gi: Tensor, gh: Tensor, h: Tensor, b_ih: Tensor, b_hh: Tensor) -> Tensor:
-        gh, h, b_hh = gh.contiguous(), h.contiguous(), b_hh.contiguous()
-        out, rz, n = _ext.gru_gates_forward(gi.contiguous(), gh, h, b_ih.contiguous(), b_hh)
-        ctx.save_for_backward(gh, h, rz, n, b_hh)
-        return out
-
-    @staticmethod
-    @once_differentiable
-    def backward(ctx, grad: Tensor):
-        dgi, dgh, dh = _ext.gru_gates_backward(grad.contiguous(), *ctx.saved_tensors)
-        return dgi, dgh, dh, dgi.sum(0), dgh.sum(0)
-
-
-def gru_gates(gi: Tensor, gh: Tensor, h: Tensor, b_ih: Tensor, b_hh: Tensor) -> Tensor:
-    """:func:`gru_gates_reference`, fused in C++ where available."""
-    if _fast(gi, gh, h, b_ih, b_hh):
-        return _GRUGates.apply(gi, gh, h, b_ih, b_hh)
-    return gru_gates_reference(gi, gh, h, b_ih, b_hh)
-
-
-# ---------------------------------------------------------------------- aggregation
 class AggregationPlan:
-    """The fixed edges of one propagation step, for :func:`tanh_aggregate`.
+    """The fixed edges of one propagation step: which message rows each destination sums.
 
-    Message table ``k`` is ``(N_k, slots_k · d)``: one row of width ``d`` per (source node, edge type
-    slot), flat row ``offset_k + node · slots_k + slot``; ``rows[k] = N_k · slots_k``. Edge ``e`` adds
-    ``w[e] · tanh(row src[e] + bias)`` to destination ``dst[e]`` of ``n_dst`` (``src`` local to its
-    table). Both CSR layouts are built once: by destination (forward) and by source row (backward)."""
+    Message table ``k`` holds ``N_k · slots_k`` rows of width ``d`` (one per source node and edge-type
+    slot; local row ``node · slots_k + slot``). Edge ``e`` adds ``w[e] · tanh(row src[e] + bias)`` to
+    destination ``dst[e]`` of ``n_dst`` (``src`` local to its table). Both CSR layouts are built once:
+    by destination (forward) and by source row (backward)."""
 
     def __init__(self, rows: Sequence[int], src: Sequence[np.ndarray], dst: Sequence[np.ndarray],
                  w: Sequence[np.ndarray], n_dst: int) -> None:  # fmt: skip
+        if not rows:
+            raise ValueError("aggregation plan: no message tables")
         self.rows = [int(r) for r in rows]
         self.n_dst = int(n_dst)
         offsets = np.concatenate([[0], np.cumsum(self.rows)]).astype(np.int64)
         flat_src = np.concatenate([np.asarray(s, dtype=np.int64) + offsets[k] for k, s in enumerate(src)])
         flat_dst = np.concatenate([np.asarray(x, dtype=np.int64) for x in dst])
         flat_w = np.concatenate([np.asarray(x, dtype=np.float32).reshape(-1) for x in w])
-        total = int(offsets[-1])
-        if flat_src.size and (flat_src.min() < 0 or flat_src.max() >= total):
-            raise ValueError("aggregation plan: a source row is outside the message tables")
+        if any(np.asarray(s).size and (np.min(s) < 0 or np.max(s) >= r) for s, r in zip(src, self.rows)):
+            raise ValueError("aggregation plan: a source row is outside its message table")
         if flat_dst.size and (flat_dst.min() < 0 or flat_dst.max() >= self.n_dst):
             raise ValueError("aggregation plan: a destination is outside the output")
         self.src_local = [torch.from_numpy(np.asarray(s, dtype=np.int64)) for s in src]  # for the PyTorch path
@@ -181,43 +163,151 @@ class AggregationPlan:
             return torch.from_numpy(indptr), torch.from_numpy(values[order].copy()), torch.from_numpy(flat_w[order].copy())
 
         self.by_dst = csr(flat_dst, flat_src, self.n_dst)
-        self.by_src = csr(flat_src, flat_dst, total)
+        self.by_src = csr(flat_src, flat_dst, int(offsets[-1]))
 
 
-def tanh_aggregate_reference(plan: AggregationPlan, sources: Sequence[Tensor], biases: Sequence[Tensor], d: int) -> Tensor:
-    """``(n_dst, d)``: per destination, the weighted sum of ``tanh(row + bias)`` of its incoming message rows."""
-    dtype = torch.promote_types(sources[0].dtype, torch.float32)
-    out = torch.zeros(plan.n_dst, d, dtype=dtype, device=sources[0].device)
-    for p, b, src, dst, w in zip(sources, biases, plan.src_local, plan.dst_local, plan.w_local):
+def tanh_aggregate_reference(plan: AggregationPlan, tables: Sequence[Tensor], biases: Sequence[Tensor], d: int) -> Tensor:
+    """``(n_dst, d)``: per destination, the weighted sum of ``tanh(row + bias)`` of its incoming message rows;
+    ``tables[k]`` ``(N_k, slots_k · d)`` (a message Linear's product without bias), ``biases[k]`` ``(slots_k · d,)``."""
+    if len(tables) != len(plan.rows) or any(t.numel() != r * d for t, r in zip(tables, plan.rows)):
+        raise ValueError(f"message tables of {[t.numel() // d for t in tables]} rows, the plan has {plan.rows}")
+    dtype = torch.promote_types(tables[0].dtype, torch.float32)
+    out = torch.zeros(plan.n_dst, d, dtype=dtype, device=tables[0].device)
+    for p, b, src, dst, w in zip(tables, biases, plan.src_local, plan.dst_local, plan.w_local):
         rows = torch.tanh(p + b).reshape(-1, d).index_select(0, src)
         out.index_add_(0, dst, rows.to(dtype) * w.to(dtype))
     return out
 
 
-class _TanhAggregate(torch.autograd.Function):
-    @staticmethod
-    def forward(ctx, plan: AggregationPlan, d: int, n: int, *tensors: Tensor) -> Tensor:
-        tensors = [t.contiguous() for t in tensors]
-        out = _ext.tanh_aggregate_forward(tensors[:n], tensors[n:], *plan.by_dst, d)
-        ctx.save_for_backward(*tensors)
-        ctx.plan, ctx.d, ctx.n = plan, d, n
-        return out
+# ---------------------------------------------------------------------- one propagation step
+@dataclass(frozen=True)
+class StepSpec:
+    """What one propagation step reads and writes, fixed for a network and a batch structure.
+
+    ``in_types``: the node types whose states the step reads; ``sources``: those whose messages it
+    aggregates (the order of ``aggregation``'s tables); ``dst_types``: those it updates, stacked in
+    that order into the aggregation's output (``sizes`` rows each). ``slots[t]``: message edge types
+    of ``t`` (0 without a message Linear); ``has_update[t]``: whether ``t`` has a GRU."""
+
+    in_types: tuple[str, ...]
+    sources: tuple[str, ...]
+    dst_types: tuple[str, ...]
+    sizes: tuple[int, ...]
+    slots: dict[str, int]
+    has_update: dict[str, bool]
+    aggregation: AggregationPlan
+
+
+Weights = dict[str, dict[str, Tensor]]  # type → {"w_msg", "b_msg", "w_ih", "b_ih", "w_hh", "b_hh"} (those it has)
+
+
+def propagation_step(spec: StepSpec, h: dict[str, Tensor], weights: Weights, d: int) -> dict[str, Tensor]:
+    """One step of the default NerveNet network: tanh message Linear per source type, mean/sum
+    aggregation of every edge type (the plan's weights), GRU update per destination type.
+
+    h ``{type: (N_t, d)}`` → ``{type: (N_t, d)}`` for ``spec.dst_types``. On the C++ path one matmul
+    per type computes the message and ``W_hh`` projections together, the kernels do the rest, and the
+    backward is written by hand (:class:`_Step`); the PyTorch path is the same math in plain ops."""
+    tensors = [h[t] for t in spec.in_types]
+    stacked = []
+    for t in spec.in_types:
+        parts = [weights[t][k] for k in ("w_msg", "w_hh") if k in weights[t]]
+        stacked.append(parts[0] if len(parts) == 1 else torch.cat(parts))
+    per_source = [weights[t]["b_msg"] for t in spec.sources]
+    per_dst = [weights[u][k] for u in spec.dst_types for k in ("w_ih", "b_ih", "b_hh")]
+    if _fast(*tensors, *stacked, *per_source, *per_dst):
+        out = _Step.apply(spec, d, *tensors, *stacked, *per_source, *per_dst)
+        return dict(zip(spec.dst_types, out))
+    return _step_reference(spec, h, weights, d)
+
+
+def _step_reference(spec: StepSpec, h: dict[str, Tensor], weights: Weights, d: int) -> dict[str, Tensor]:
+    def product(x: Tensor, w: Tensor) -> Tensor:  # float32 even under an outer autocast
+        return torch.nn.functional.linear(x, w).float()
+
+    tables = [product(h[t], weights[t]["w_msg"]) for t in spec.sources]
+    agg = tanh_aggregate_reference(spec.aggregation, tables, [weights[t]["b_msg"] for t in spec.sources], d)
+    m = dict(zip(spec.dst_types, agg.split(list(spec.sizes))))
+    out = {}
+    for u in spec.dst_types:
+        w = weights[u]
+        out[u] = gru_gates_reference(product(m[u], w["w_ih"]), product(h[u], w["w_hh"]), h[u], w["b_ih"], w["b_hh"])
+    return out
+
+
+class _Step(torch.autograd.Function):
+    """:func:`propagation_step` on the C++ path. Inputs: the states of ``in_types``, each type's stacked
+    projection weight ``[W_msg; W_hh]`` (the parts it has), the sources' message biases, and per
+    destination type ``W_ih, b_ih, b_hh``."""
 
     @staticmethod
-    @once_differentiable
-    def backward(ctx, grad: Tensor):
-        saved, n = list(ctx.saved_tensors), ctx.n
-        grads = _ext.tanh_aggregate_backward(saved[:n], saved[n:], grad.contiguous(), *ctx.plan.by_src, ctx.d)
-        return (None, None, None, *grads, *(g.sum(0) for g in grads))
-
-
-def tanh_aggregate(plan: AggregationPlan, sources: Sequence[Tensor], biases: Sequence[Tensor], d: int) -> Tensor:
-    """:func:`tanh_aggregate_reference`, fused in C++ where available: ``sources[k]`` ``(N_k, slots_k · d)``
-    (a message Linear's product without bias), ``biases[k]`` ``(slots_k · d,)`` → ``(n_dst, d)``."""
-    if len(sources) != len(plan.rows) or any(s.numel() != r * d for s, r in zip(sources, plan.rows)):
-        raise ValueError(
-            f"tanh_aggregate: message tables of {[s.numel() // d for s in sources]} rows, the plan has {plan.rows}"
+    @torch.amp.custom_fwd(device_type="cpu", cast_inputs=torch.float32)  # float32 inside an outer autocast
+    def forward(ctx, spec: StepSpec, d: int, *tensors: Tensor):
+        n_in, n_src = len(spec.in_types), len(spec.sources)
+        h = [x.contiguous() for x in tensors[:n_in]]
+        stacked = [x.contiguous() for x in tensors[n_in : 2 * n_in]]
+        b_msg = [x.contiguous() for x in tensors[2 * n_in : 2 * n_in + n_src]]
+        per_dst = [x.contiguous() for x in tensors[2 * n_in + n_src :]]
+        idx = {t: i for i, t in enumerate(spec.in_types)}
+        G = [torch.mm(x, w.t()) for x, w in zip(h, stacked)]  # (N_t, K_t): [messages | gh]
+        agg = spec.aggregation
+        m_all = _ext.tanh_aggregate_forward(
+            [G[idx[t]] for t in spec.sources], [spec.slots[t] for t in spec.sources], b_msg, *agg.by_dst, d
         )
-    if _fast(*sources, *biases):
-        return _TanhAggregate.apply(plan, d, len(sources), *sources, *biases)
-    return tanh_aggregate_reference(plan, sources, biases, d)
+        m = m_all.split(list(spec.sizes))
+        outs, saved_gates = [], []
+        for j, u in enumerate(spec.dst_types):
+            w_ih, b_ih, b_hh = per_dst[3 * j : 3 * j + 3]
+            gi = torch.mm(m[j], w_ih.t())
+            out, rz, n = _ext.gru_gates_forward(gi, G[idx[u]], spec.slots[u] * d, h[idx[u]], b_ih, b_hh)
+            outs.append(out)
+            saved_gates += [rz, n]
+        ctx.save_for_backward(*h, *stacked, *b_msg, *per_dst, *G, m_all, *saved_gates)
+        ctx.spec, ctx.d = spec, d
+        return tuple(outs)
+
+    @staticmethod
+    @torch.amp.custom_bwd(device_type="cpu")
+    @once_differentiable
+    def backward(ctx, *grads: Tensor):
+        spec, d = ctx.spec, ctx.d
+        n_in, n_src, n_dst = len(spec.in_types), len(spec.sources), len(spec.dst_types)
+        saved = list(ctx.saved_tensors)
+        h, saved = saved[:n_in], saved[n_in:]
+        stacked, saved = saved[:n_in], saved[n_in:]
+        b_msg, saved = saved[:n_src], saved[n_src:]
+        per_dst, saved = saved[: 3 * n_dst], saved[3 * n_dst :]
+        G, saved = saved[:n_in], saved[n_in:]
+        m_all, gates = saved[0], saved[1:]
+        idx = {t: i for i, t in enumerate(spec.in_types)}
+
+        dG = [torch.empty_like(g) for g in G]
+        for t, i in idx.items():  # the column blocks this step does not fill are zero
+            if t not in spec.sources and spec.slots[t]:
+                dG[i][:, : spec.slots[t] * d] = 0.0
+            if t not in spec.dst_types and spec.has_update[t]:
+                dG[i][:, spec.slots[t] * d :] = 0.0
+        dm_all = torch.empty_like(m_all)
+        dm = dm_all.split(list(spec.sizes))
+        m = m_all.split(list(spec.sizes))
+        direct, d_dst = {}, []
+        for j, u in enumerate(spec.dst_types):
+            w_ih, _, b_hh = per_dst[3 * j : 3 * j + 3]
+            g = grads[j] if grads[j] is not None else torch.zeros_like(h[idx[u]])
+            rz, n = gates[2 * j], gates[2 * j + 1]
+            dgi, dh, db_ih, db_hh = _ext.gru_gates_backward(
+                g.contiguous(), G[idx[u]], spec.slots[u] * d, h[idx[u]], rz, n, b_hh, dG[idx[u]]
+            )
+            torch.mm(dgi, w_ih, out=dm[j])
+            direct[u] = dh
+            d_dst += [dgi.t().mm(m[j]), db_ih, db_hh]
+        agg = spec.aggregation
+        d_bmsg = _ext.tanh_aggregate_backward(
+            [G[idx[t]] for t in spec.sources], [spec.slots[t] for t in spec.sources], b_msg, dm_all,
+            *agg.by_src, d, [dG[idx[t]] for t in spec.sources],
+        )  # fmt: skip
+        d_h, d_stacked = [], []
+        for t, i in idx.items():
+            d_h.append(torch.addmm(direct[t], dG[i], stacked[i]) if t in direct else dG[i].mm(stacked[i]))
+            d_stacked.append(dG[i].t().mm(h[i]))
+        return (None, None, *d_h, *d_stacked, *d_bmsg, *d_dst)

@@ -128,6 +128,8 @@ class GraphNetwork(nn.Module):
         # Outgoing edge types of each source type, in a fixed order: row j of a source's message block.
         self.out_edges = {t: [et for et in self.edge_types if et[0] == t] for t in self.node_types}
         self.fused = cfg.message == "mlp" and not cfg.message_layers
+        # The default network runs as kernels.propagation_step (mean/sum aggregation only: it sums messages).
+        self.fused_gru = self.fused and cfg.update == "gru" and cfg.aggregation != "max"
 
         self.input = nn.ModuleDict(
             {t: mlp(len(NODE_FEATURES[t]), cfg.input_layers, d, out_activation=True) for t in self.node_types}
@@ -190,15 +192,7 @@ class GraphNetwork(nn.Module):
         plan = {
             "edges": edges,
             "by_source": by_source,
-            "aggregation": kernels.AggregationPlan(
-                [n[t] * len(self.out_edges[t]) for t in by_source],
-                [v[0].numpy() for v in by_source.values()],
-                [v[1].numpy() for v in by_source.values()],
-                [v[2].numpy() for v in by_source.values()],
-                acc,
-            )
-            if by_source
-            else None,
+            "step": self._step_spec(dst_types, by_source, n, acc) if self.fused_gru and by_source else None,
             "sizes": [n[t] for t in dst_types],
             "n_all": acc,
             "per_type": per_type,
@@ -206,11 +200,32 @@ class GraphNetwork(nn.Module):
         gb.derived[key] = plan
         return plan
 
+    def _step_spec(self, dst_types: tuple[str, ...], by_source: dict, n: dict[str, int], n_dst: int) -> kernels.StepSpec:
+        """The :class:`~mtnerve.models.kernels.StepSpec` of a step of the fused default network."""
+        sources = tuple(by_source)
+        slots = {t: len(self.out_edges[t]) if t in self.message else 0 for t in self.node_types}
+        aggregation = kernels.AggregationPlan(
+            [n[t] * slots[t] for t in sources],
+            [by_source[t][0].numpy() for t in sources],
+            [by_source[t][1].numpy() for t in sources],
+            [by_source[t][2].numpy() for t in sources],
+            n_dst,
+        )
+        return kernels.StepSpec(
+            in_types=tuple(t for t in self.node_types if t in sources or t in dst_types),
+            sources=sources,
+            dst_types=dst_types,
+            sizes=tuple(n[t] for t in dst_types),
+            slots=slots,
+            has_update={t: t in self.update for t in self.node_types},
+            aggregation=aggregation,
+        )
+
     # ------------------------------------------------------------------ forward
     def forward(self, gb: GraphBatch, x: dict[str, Tensor]) -> dict[str, Tensor]:
         """x ``{type: (N_t, F_t)}`` → final states ``{type: (N_t, d)}`` of the ``outputs`` types."""
         h = {t: self.input[t](x[t]).float() for t in self.node_types}  # float32 even under an outer autocast
-        if self.fused and self.update_kind == "gru":
+        if self.fused_gru:
             return self._forward_fused_gru(gb, h)
         for step in range(self.steps):
             dst_types = self.updated[step]
@@ -223,38 +238,28 @@ class GraphNetwork(nn.Module):
         return h
 
     def _forward_fused_gru(self, gb: GraphBatch, h: dict[str, Tensor]) -> dict[str, Tensor]:
-        """The default network (one-Linear messages, mean/sum aggregation, GRU updates) as three kinds of
-        call per step: the Linear projections (PyTorch matmuls), the message tanh + aggregation of every
-        edge type (:func:`~mtnerve.models.kernels.tanh_aggregate`) and the GRU gates
-        (:func:`~mtnerve.models.kernels.gru_gates`, ``nn.GRUCell``'s math with its parameters); the
-        latter two are fused C++ kernels where they build, else the same function in PyTorch ops.
-
-        Not fused: the message Linear and the GRU's ``W_hh`` both read ``h_t``, but one
-        ``(2304, 64) @ (64, 384)`` fp32 matmul took as long as two ``(64, 192)`` ones (1.11 vs 2 × 0.55 ms
-        on the 2-core dev machine), and the backward of slicing its output wrote a zero-filled full-size gradient
-        per slice, which made the fused version slower overall."""
-        d = self.d
-        msg = {t: (self.message[t][0].weight, self.message[t][0].bias) for t in self.message}
-        cells = {t: (c.weight_ih, c.bias_ih, c.weight_hh, c.bias_hh) for t, c in self.update.items()}
-
-        def product(x: Tensor, w: Tensor) -> Tensor:
-            """``x wᵀ``: ``(N, i) → (N, o)`` without bias (the kernels add it), float32 even under an outer autocast."""
-            return nn.functional.linear(x, w).float()
-
+        """The default network (one-Linear tanh messages, mean/sum aggregation, GRU updates), one
+        :func:`~mtnerve.models.kernels.propagation_step` per step: fused C++ kernels with a hand-written
+        backward where they build (one matmul per node type computes its message and ``W_hh``
+        projections together), else the same math in PyTorch ops (``nn.GRUCell``'s, with its parameters)."""
+        weights: kernels.Weights = {t: {} for t in self.node_types}
+        for t, lin in self.message.items():
+            weights[t].update(w_msg=lin[0].weight, b_msg=lin[0].bias)
+        for t, c in self.update.items():
+            weights[t].update(w_ih=c.weight_ih, b_ih=c.bias_ih, w_hh=c.weight_hh, b_hh=c.bias_hh)
         for step in range(self.steps):
             dst_types = self.updated[step]
             plan = self._plan(gb, dst_types)
-            if plan["edges"]:
-                sources = list(plan["by_source"])
-                products = [product(h[t], msg[t][0]) for t in sources]  # (N_t, |out_edges(t)|·d) each
-                agg = kernels.tanh_aggregate(plan["aggregation"], products, [msg[t][1] for t in sources], d)
-                m = dict(zip(dst_types, agg.split(plan["sizes"])))
-            else:
-                m = {t: torch.zeros_like(h[t]) for t in dst_types}
+            if plan["step"] is not None:
+                h = kernels.propagation_step(plan["step"], h, weights, self.d)
+                continue
+            # No edge into the updated types at this step: the GRUs see zero messages.
             new = {}
             for t in dst_types:
-                w_ih, b_ih, w_hh, b_hh = cells[t]
-                new[t] = kernels.gru_gates(product(m[t], w_ih), product(h[t], w_hh), h[t], b_ih, b_hh)
+                w = weights[t]
+                gi = nn.functional.linear(torch.zeros_like(h[t]), w["w_ih"]).float()
+                gh = nn.functional.linear(h[t], w["w_hh"]).float()
+                new[t] = kernels.gru_gates_reference(gi, gh, h[t], w["b_ih"], w["b_hh"])
             h = new
         return h
 
