@@ -6,7 +6,11 @@ GFLOP/s beside the machine's 1024×1024 fp32 matmul rate, a plain-list vs SyncVe
 comparison, the ceiling this machine puts on our rate (env stepping as measured plus every matmul
 at the peak bf16 rate, all else free), and as the last line ``sps_ratio_vs_sb3=<ours/theirs>``.
 
-    python tools/bench_training.py [--config configs/nervenet_multitask.yaml] [--steps 20480] [--threads 1] [key=value ...]
+    python tools/bench_training.py [--config configs/nervenet_multitask.yaml] [--steps 20480] [--threads 1]
+                                   [--repeats 3] [key=value ...]
+
+The machine this was written on is shared and drifts by tens of percent within minutes, so the two
+sides run in ``--repeats`` pairs, alternating which goes first, and the ratio is the pairs' median.
 
 SB3 comes from the ``bench`` extra: ``pip install -e .[bench]``.
 """
@@ -29,7 +33,7 @@ import torch  # noqa: E402
 
 import mtnerve  # noqa: E402, F401  (registers the environments)
 from mtnerve.config import load_config  # noqa: E402
-from mtnerve.models import build_model  # noqa: E402
+from mtnerve.models import build_model, kernels  # noqa: E402
 from mtnerve.ppo.rollout import TaskEnvs, make_env_fn, task_morphologies  # noqa: E402
 from mtnerve.train import train  # noqa: E402
 
@@ -99,13 +103,40 @@ def bench_vector_env(steps: int = 2000) -> tuple[float, float]:
     return plain_sps, vec_sps
 
 
+def run_ours(cfg, flops: float) -> dict:
+    """One training run of ``cfg`` in a temporary directory: steps/s and the time breakdown."""
+    torch.set_num_threads(cfg.train.torch_threads)
+    with tempfile.TemporaryDirectory() as tmp:
+        result = train(cfg, Path(tmp) / "run")
+        rows = [json.loads(line) for line in (Path(tmp) / "run" / "metrics.jsonl").read_text().splitlines()]
+    wall = rows[-1]["time/total_s"]
+    # Samples passed through forward+backward in the update (epochs may stop early on KL).
+    steps_of = np.diff([0] + [r["global_step"] for r in rows])
+    update_samples = int(sum(r["epochs"] * k for r, k in zip(rows, steps_of)))
+    upd_s = sum(r["time/update_s"] for r in rows)
+    return {
+        "steps": result.global_step,
+        "wall": wall,
+        "sps": result.global_step / wall,
+        "env_s": sum(r["time/env_s"] for r in rows),
+        "pol_s": sum(r["time/policy_s"] for r in rows),
+        "upd_s": upd_s,
+        "update_samples": update_samples,
+        "update_gflops": 3 * flops * update_samples / upd_s / 1e9,
+    }
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--config", default="configs/nervenet_multitask.yaml")
     parser.add_argument("--steps", type=int, default=20480, help="env steps for each side (>= 20k)")
     parser.add_argument("--threads", type=int, default=None, help="torch threads for both (default: the config's)")
+    parser.add_argument("--repeats", type=int, default=3,
+                        help="pairs of runs, alternating which side goes first; the ratio is the median of the pairs'")  # fmt: skip
     parser.add_argument("overrides", nargs="*", help="dotted config overrides for our side, e.g. train.precision=bfloat16")
     args = parser.parse_args()
+    if args.repeats < 1:
+        parser.error("--repeats must be at least 1")
 
     overrides = [f"train.total_steps={args.steps}", "train.progress=false", "wandb.mode=disabled",
                  "train.checkpoint_every=1000000"]  # fmt: skip
@@ -114,8 +145,10 @@ def main() -> int:
     overrides += args.overrides
     cfg = load_config(args.config, overrides)
     threads = cfg.train.torch_threads
+    kernels_path = "fused C++" if kernels.extension() is not None else "PyTorch ops"
     print(f"machine: {os.cpu_count()} cpus, torch {torch.__version__}, {threads} torch thread(s) for both sides "
-          f"(ours: {cfg.train.rollout_threads} in the rollout), precision {cfg.train.precision}")  # fmt: skip
+          f"(ours: {cfg.train.rollout_threads} in the rollout), precision {cfg.train.precision}, "
+          f"NerveNet step: {kernels_path} (MTNERVE_KERNELS={kernels.kernels_mode()})")  # fmt: skip
     print(f"config: {args.config}  model={cfg.model.kind}  bodies={cfg.env.walkers + cfg.env.xml_files}  "
           f"envs={cfg.env.num_envs}  batch={cfg.batch_steps}  epochs={cfg.ppo.epochs}  minibatch={cfg.ppo.minibatch_size}")  # fmt: skip
 
@@ -126,42 +159,43 @@ def main() -> int:
     mm_bf16 = matmul_gflops(threads, dtype=torch.bfloat16)
     flops = forward_flops_per_sample(cfg)
 
-    torch.set_num_threads(threads)
-    with tempfile.TemporaryDirectory() as tmp:
-        result = train(cfg, Path(tmp) / "run")
-        rows = [json.loads(line) for line in (Path(tmp) / "run" / "metrics.jsonl").read_text().splitlines()]
-    wall = rows[-1]["time/total_s"]
-    ours = result.global_step / wall
-    env_s = sum(r["time/env_s"] for r in rows)
-    pol_s = sum(r["time/policy_s"] for r in rows)
-    upd_s = sum(r["time/update_s"] for r in rows)
-    # Samples passed through forward+backward in the update (epochs may stop early on KL).
-    steps_of = np.diff([0] + [r["global_step"] for r in rows])
-    update_samples = int(sum(r["epochs"] * k for r, k in zip(rows, steps_of)))
-    update_gflops = 3 * flops * update_samples / upd_s / 1e9
+    # The machine is shared and its speed drifts by tens of percent within minutes: run the two sides
+    # in pairs, alternating which goes first, and take the median of the pairs' ratios.
+    pairs = []
+    for r in range(args.repeats):
+        if r % 2 == 0:
+            ours = run_ours(cfg, flops)
+            theirs = bench_sb3(args.steps, threads)
+        else:
+            theirs = bench_sb3(args.steps, threads)
+            ours = run_ours(cfg, flops)
+        pairs.append((ours["sps"] / theirs, ours, theirs))
+        print(f"pair {r + 1}/{args.repeats}: ours {ours['sps']:.0f} steps/s, sb3 {theirs:.0f} steps/s, "
+              f"ratio {ours['sps'] / theirs:.2f}")  # fmt: skip
+    ratio, ours, theirs = sorted(pairs, key=lambda p: p[0])[len(pairs) // 2]
 
-    theirs = bench_sb3(args.steps, threads)
-
-    print(f"ours  ({cfg.model.kind}, {len(cfg.env.walkers) + len(cfg.env.xml_files)} bodies): "
-          f"{result.global_step} env steps in {wall:.1f} s = {ours:.0f} steps/s")  # fmt: skip
+    wall, env_s, pol_s, upd_s = ours["wall"], ours["env_s"], ours["pol_s"], ours["upd_s"]
+    print(f"median pair, ours  ({cfg.model.kind}, {len(cfg.env.walkers) + len(cfg.env.xml_files)} bodies): "
+          f"{ours['steps']} env steps in {wall:.1f} s = {ours['sps']:.0f} steps/s")  # fmt: skip
     other = wall - env_s - pol_s - upd_s
     print(f"  breakdown: env step {env_s:.1f} s ({env_s / wall:.0%}), policy forward {pol_s:.1f} s ({pol_s / wall:.0%}), "
           f"PPO update {upd_s:.1f} s ({upd_s / wall:.0%}), other {other:.1f} s")  # fmt: skip
-    print(f"  env-only rate {result.global_step / env_s:.0f} steps/s; forward {pol_s / (result.global_step / cfg.env.num_envs) * 1e3:.2f} ms "
+    print(f"  env-only rate {ours['steps'] / env_s:.0f} steps/s; forward {pol_s / (ours['steps'] / cfg.env.num_envs) * 1e3:.2f} ms "
           f"per control step ({cfg.env.num_envs} envs)")  # fmt: skip
-    print(f"  update: {flops / 1e6:.2f} MFLOP per sample forward (x3 fwd+bwd), {update_samples} sample passes, "
-          f"{update_gflops:.1f} GFLOP/s achieved vs a 1024x1024 matmul at {mm:.1f} GFLOP/s fp32 ({update_gflops / mm:.0%}), "
-          f"{mm_bf16:.1f} GFLOP/s bf16 ({update_gflops / mm_bf16:.0%})")  # fmt: skip
+    g = ours["update_gflops"]
+    print(f"  update: {flops / 1e6:.2f} MFLOP per sample forward (x3 fwd+bwd), {ours['update_samples']} sample passes, "
+          f"{g:.1f} GFLOP/s achieved vs a 1024x1024 matmul at {mm:.1f} GFLOP/s fp32 ({g / mm:.0%}), "
+          f"{mm_bf16:.1f} GFLOP/s bf16 ({g / mm_bf16:.0%})")  # fmt: skip
     # The best this machine could do: env stepping as measured, and the arithmetic of the rollout
     # forward (one pass per step) and of the update (3 passes per sample per epoch) at the peak bf16
     # matmul rate, with every elementwise op, gather and scatter free.
-    n = result.global_step
-    floor_s = env_s + (n + 3 * update_samples) * flops / (mm_bf16 * 1e9)
+    n = ours["steps"]
+    floor_s = env_s + (n + 3 * ours["update_samples"]) * flops / (mm_bf16 * 1e9)
     print(f"  ceiling: env step as measured + all matmul arithmetic at the bf16 peak ({mm_bf16:.0f} GFLOP/s), "
           f"everything else free: {n / floor_s:.0f} steps/s, ratio <= {n / floor_s / theirs:.2f}; the update alone "
           f"would have to run {upd_s / max(floor_s - env_s, 1e-9):.1f}x faster than now")  # fmt: skip
-    print(f"sb3   (PPO MlpPolicy, Walker2d-v5, 8 envs, n_steps 256, 10 epochs, batch 64): {theirs:.0f} steps/s")
-    print(f"sps_ratio_vs_sb3={ours / theirs:.2f}")
+    print(f"median pair, sb3   (PPO MlpPolicy, Walker2d-v5, 8 envs, n_steps 256, 10 epochs, batch 64): {theirs:.0f} steps/s")
+    print(f"sps_ratio_vs_sb3={ratio:.2f}")
     return 0
 
 

@@ -5,13 +5,15 @@
 
 On one fixed batch of random observations (2048 samples per body, the config's model) it times:
 
-- one epoch of ``PPOUpdater.update`` with float32 and with ``train.precision=bfloat16`` matmuls;
-- the rollout's policy forward (2 envs per body) under both precisions;
+- one epoch of ``PPOUpdater.update`` on NerveNet's fused C++ step and on plain PyTorch ops
+  (``mtnerve/models/kernels.py``), each with float32 and with ``train.precision=bfloat16`` matmuls;
+- the rollout's policy forward (2 envs per body) on both paths and under both precisions;
 - the Adam step with PyTorch's fused kernel and with the per-parameter loop;
 - one epoch at 1 and at 2 torch threads;
 - the update's cost per sample at minibatches of 32, 64 and 128 samples per body.
 
-Prints the median of ``--reps`` interleaved timings each and, last, ``bf16_update_speedup=<f32/bf16>``.
+Prints the median of ``--reps`` interleaved timings each, ``bf16_update_speedup=<f32/bf16>`` (fused
+path) and, last, ``fused_update_speedup=<pytorch/fused>`` (float32).
 """
 
 from __future__ import annotations
@@ -24,7 +26,7 @@ import time
 import torch
 
 from mtnerve.config import load_config
-from mtnerve.models import build_model
+from mtnerve.models import build_model, kernels
 from mtnerve.models.base import gaussian_log_prob
 from mtnerve.ppo.buffer import TaskBatch
 from mtnerve.ppo.ppo import PPOUpdater
@@ -79,11 +81,18 @@ def main(argv: list[str] | None = None) -> int:
 
     times: dict[str, list[float]] = {}
     seconds(lambda: updater.update(batches))  # warm-up
+    fused = kernels.extension() is not None
+    paths = ("cpp", "torch") if fused else ("torch",)
+    names = {"cpp": "fused", "torch": "pytorch"}
     for _ in range(args.reps):
-        for precision in ("float32", "bfloat16"):
-            with matmul_precision(precision):
-                times.setdefault(f"update epoch, {precision} (s)", []).append(seconds(lambda: updater.update(batches)))
-                times.setdefault(f"rollout forward, {precision} (ms)", []).append(1e3 * seconds(forward, 100))
+        for path in paths:
+            kernels.set_kernels(path)
+            for precision in ("float32", "bfloat16"):
+                with matmul_precision(precision):
+                    key = f"{names[path]}, {precision}"
+                    times.setdefault(f"update epoch, {key} (s)", []).append(seconds(lambda: updater.update(batches)))
+                    times.setdefault(f"rollout forward, {key} (ms)", []).append(1e3 * seconds(forward, 100))
+        kernels.set_kernels(paths[0])
         for name, opt in adams.items():
             times.setdefault(f"Adam step, {name} (ms)", []).append(1e3 * seconds(opt.step, 50))
         for threads in (1, 2):
@@ -99,7 +108,12 @@ def main(argv: list[str] | None = None) -> int:
     med = {k: statistics.median(v) for k, v in times.items()}
     for k, v in med.items():
         print(f"{k:48s} {v:8.3f}")
-    print(f"bf16_update_speedup={med['update epoch, float32 (s)'] / med['update epoch, bfloat16 (s)']:.2f}")
+    best = names[paths[0]]
+    print(f"bf16_update_speedup={med[f'update epoch, {best}, float32 (s)'] / med[f'update epoch, {best}, bfloat16 (s)']:.2f}")
+    if not fused:
+        print("fused_update_speedup=nan (the C++ kernels did not build; see the warning above)")
+        return 1
+    print(f"fused_update_speedup={med['update epoch, pytorch, float32 (s)'] / med['update epoch, fused, float32 (s)']:.2f}")
     return 0
 
 
