@@ -11,9 +11,12 @@ Aggregation: messages of one edge type are reduced per destination node by ``mea
 at a node type are then **summed** (as PyG's ``HeteroConv(aggr="sum")``), so a joint gets "its
 parent's message + the mean of its children's messages" under mean aggregation.
 
-The whole mixed-body batch is one :class:`~mtnerve.graph.GraphBatch`. Mean and sum aggregation are
-one ``index_select`` + ``index_add_`` over a single message table of every edge type, with the
-inverse in-degree precomputed per batch structure (the graphs are fixed, so this never changes).
+The whole mixed-body batch is one :class:`~mtnerve.graph.GraphBatch`; the index plans of every step
+(which message rows each node sums, the inverse in-degrees for ``mean``) are built once per batch
+structure, since the graphs are fixed. The default network (one-Linear messages, mean/sum
+aggregation, GRU) runs each step as :func:`mtnerve.models.kernels.propagation_step`: fused C++ CPU
+kernels with a hand-written backward, or the same math in PyTorch ops where they are not built. Other
+variants take the generic path: ``index_select`` + ``index_add_`` over one message table per source type.
 
 TreeNet (the paper's baseline) is the same network on a star graph (root ↔ every joint) with one
 propagation step.
