@@ -110,7 +110,11 @@ def extension():
     if _ext is None:
         if mode == "cpp":
             raise KernelBuildError(f"MTNERVE_KERNELS=cpp but the C++ kernels did not build: {_build_error}")
-        warnings.warn(f"mtnerve: fused CPU kernels unavailable, using PyTorch ops ({_build_error})", stacklevel=3)
+        warnings.warn(
+            f"mtnerve: fused CPU kernels unavailable, using PyTorch ops, the same math, slower ({_build_error}); "
+            "MTNERVE_KERNELS=torch skips the build",
+            stacklevel=2,
+        )
         _mode = "torch"  # a failed auto build: stop trying (and warning) for the rest of the process
     return _ext
 
