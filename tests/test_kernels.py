@@ -24,14 +24,6 @@ def cpp():
     kernels.set_kernels(before)
 
 
-def _grads(fn, inputs):
-    leaves = [x.detach().clone().requires_grad_() for x in inputs]
-    out = fn(leaves)
-    g = torch.randn_like(out, generator=torch.Generator().manual_seed(1))
-    out.backward(g)
-    return out.detach(), [x.grad for x in leaves]
-
-
 def _close(a, b, tol=2e-5):
     scale = max(b.abs().max().item(), 1.0)
     assert (a - b).abs().max().item() <= tol * scale
@@ -126,11 +118,13 @@ def test_bad_plans_and_tables_are_refused():
         kernels.tanh_aggregate_reference(plan, [torch.zeros(3, 8)], [torch.zeros(8)], 8)
 
 
-def test_nervenet_loss_and_gradients_equal_on_both_paths(cpp):
-    """A mixed batch of two bodies through the whole policy: same outputs and parameter gradients."""
+@pytest.mark.parametrize("kind", ["nervenet", "treenet"])
+def test_nervenet_loss_and_gradients_equal_on_both_paths(cpp, kind):
+    """A mixed batch of two bodies through the whole policy: same outputs and parameter gradients.
+    (TreeNet's root only sends: a step input without a GRU.)"""
     bodies = [Morphology.from_xml(WALKER_SPECS[w].xml_path, name=w) for w in ("Hopper", "Wolf")]
     torch.manual_seed(0)
-    policy = build_model(ModelConfig(kind="nervenet", hidden=16, propagation_steps=3), bodies)
+    policy = build_model(ModelConfig(kind=kind, hidden=16, propagation_steps=3), bodies)
     g = torch.Generator().manual_seed(0)
     obs = [torch.randn(k, m.obs_dim, generator=g) for k, m in zip((3, 5), bodies)]
 
