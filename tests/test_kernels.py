@@ -83,7 +83,7 @@ def test_propagation_step_matches_pytorch(cpp, case, seed):
         weights = {t: {} for t in in_types}
         for (t, k), x in zip(names, leaves[len(in_types) :]):
             weights[t][k] = x
-        out = kernels.propagation_step(spec, dict(zip(in_types, leaves)), weights, d)
+        out = kernels.propagation_step(spec, dict(zip(in_types, leaves)), kernels.add_projections(weights), d)
         loss = sum((out[t] * torch.linspace(-1, 1, out[t].numel()).reshape(out[t].shape)).sum() for t in dst_types)
         loss.backward()
         return [out[t].detach() for t in dst_types], [x.grad for x in leaves]

@@ -202,7 +202,17 @@ class StepSpec:
     aggregation: AggregationPlan
 
 
-Weights = dict[str, dict[str, Tensor]]  # type → {"w_msg", "b_msg", "w_ih", "b_ih", "w_hh", "b_hh"} (those it has)
+# type → the weights it has, of {"w_msg", "b_msg", "w_ih", "b_ih", "w_hh", "b_hh"}, and "w_proj" (add_projections)
+Weights = dict[str, dict[str, Tensor]]
+
+
+def add_projections(weights: Weights) -> Weights:
+    """Add each type's stacked projection weight ``w_proj = [W_msg; W_hh]`` (the parts it has), which
+    the C++ path multiplies in one matmul. Built once per forward: every propagation step shares it."""
+    for w in weights.values():
+        parts = [w[k] for k in ("w_msg", "w_hh") if k in w]
+        w["w_proj"] = parts[0] if len(parts) == 1 else torch.cat(parts)
+    return weights
 
 
 def propagation_step(spec: StepSpec, h: dict[str, Tensor], weights: Weights, d: int) -> dict[str, Tensor]:
@@ -211,12 +221,10 @@ def propagation_step(spec: StepSpec, h: dict[str, Tensor], weights: Weights, d: 
 
     h ``{type: (N_t, d)}`` → ``{type: (N_t, d)}`` for ``spec.dst_types``. On the C++ path one matmul
     per type computes the message and ``W_hh`` projections together, the kernels do the rest, and the
-    backward is written by hand (:class:`_Step`); the PyTorch path is the same math in plain ops."""
+    backward is written by hand (:class:`_Step`); the PyTorch path is the same math in plain ops.
+    ``weights`` must hold the stacked projections (:func:`add_projections`)."""
     tensors = [h[t] for t in spec.in_types]
-    stacked = []
-    for t in spec.in_types:
-        parts = [weights[t][k] for k in ("w_msg", "w_hh") if k in weights[t]]
-        stacked.append(parts[0] if len(parts) == 1 else torch.cat(parts))
+    stacked = [weights[t]["w_proj"] for t in spec.in_types]
     per_source = [weights[t]["b_msg"] for t in spec.sources]
     per_dst = [weights[u][k] for u in spec.dst_types for k in ("w_ih", "b_ih", "b_hh")]
     if _fast(*tensors, *stacked, *per_source, *per_dst):

@@ -250,6 +250,7 @@ class GraphNetwork(nn.Module):
             weights[t].update(w_msg=lin[0].weight, b_msg=lin[0].bias)
         for t, c in self.update.items():
             weights[t].update(w_ih=c.weight_ih, b_ih=c.bias_ih, w_hh=c.weight_hh, b_hh=c.bias_hh)
+        kernels.add_projections(weights)
         for step in range(self.steps):
             dst_types = self.updated[step]
             plan = self._plan(gb, dst_types)
