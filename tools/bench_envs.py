@@ -5,6 +5,9 @@ the ratio is the figure to trust, not the absolute rate). The environment is the
 ``gym.make`` (with its TimeLimit wrapper), stepped with pre-drawn random actions and reset on episode
 end; raw is ``frame_skip`` calls of ``mj_step`` per control step with the same actions.
 
+Also times gymnasium's ``Walker2d-v5`` the same way (the env on SB3's side of ``bench_training.py``),
+so the per-step cost of the two sides' simulators can be compared.
+
 Last line: ``env_over_raw=<lowest ratio over the five walkers>``.
 """
 
@@ -67,6 +70,13 @@ def main() -> None:
     for walker, e, r, ratio in rows:
         print(f"{walker:<14}{e:>14.0f}{r:>14.0f}{ratio:>10.2f}")
     print("(raw = mj_step calls per second / frame skip 4, same model, same actions, one process)")
+    ref = gym.make("Walker2d-v5")
+    actions = np.random.default_rng(0).uniform(-1, 1, (args.steps, ref.action_space.shape[0])).astype(np.float32)
+    env_rate(ref, actions[:200])  # warm-up
+    ref_rate = statistics.median(env_rate(ref, actions) for _ in range(args.rounds))
+    ref.close()
+    per_step = "  ".join(f"{walker} {1e6 / e:.0f}" for walker, e, _, _ in rows)
+    print(f"µs per control step: {per_step}  |  gymnasium Walker2d-v5 (SB3's side of bench_training) {1e6 / ref_rate:.0f}")
     print(f"env_over_raw={min(row[3] for row in rows):.2f}")
 
 
