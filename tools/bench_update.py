@@ -10,7 +10,8 @@ On one fixed batch of random observations (2048 samples per body, the config's m
 - the rollout's policy forward (2 envs per body) on both paths and under both precisions;
 - the Adam step with PyTorch's fused kernel and with the per-parameter loop;
 - one epoch at 1 and at 2 torch threads;
-- the update's cost per sample at minibatches of 32, 64 and 128 samples per body.
+- the update's cost per sample at minibatches of 32, 64 and 128 samples per body;
+- the shares of one epoch's CPU time in matmuls, in the fused step's kernels and in everything else.
 
 Prints the median of ``--reps`` interleaved timings each, ``bf16_update_speedup=<f32/bf16>`` (fused
 path) and, last, ``fused_update_speedup=<pytorch/fused>`` (float32).
@@ -52,6 +53,20 @@ def seconds(fn, repeat: int = 1) -> float:
     for _ in range(repeat):
         fn()
     return (time.perf_counter() - t) / repeat
+
+
+def time_shares(fn) -> str:
+    """Shares of ``fn``'s CPU time (torch profiler, self time): matmuls, the fused step's own time (its
+    C++ kernels and bookkeeping, matmuls excluded), the update outside the propagation, the rest."""
+    from torch.profiler import ProfilerActivity, profile
+
+    with profile(activities=[ProfilerActivity.CPU]) as prof:
+        fn()
+    events = prof.key_averages()
+    total = sum(e.self_cpu_time_total for e in events)
+    mm = sum(e.self_cpu_time_total for e in events if e.key in ("aten::mm", "aten::addmm", "aten::bmm"))
+    step = sum(e.self_cpu_time_total for e in events if e.key in ("_Step", "_StepBackward"))
+    return f"matmuls {mm / total:.0%}, fused-step kernels {step / total:.0%}, everything else {1 - (mm + step) / total:.0%}"
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -108,6 +123,7 @@ def main(argv: list[str] | None = None) -> int:
     med = {k: statistics.median(v) for k, v in times.items()}
     for k, v in med.items():
         print(f"{k:48s} {v:8.3f}")
+    print(f"one update epoch on the {names[paths[0]]} path, float32, by op: " + time_shares(lambda: updater.update(batches)))
     best = names[paths[0]]
     print(f"bf16_update_speedup={med[f'update epoch, {best}, float32 (s)'] / med[f'update epoch, {best}, bfloat16 (s)']:.2f}")
     if not fused:
