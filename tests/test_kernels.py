@@ -9,6 +9,7 @@ import torch
 from mtnerve.models import build_model, kernels
 from mtnerve.models.config import ModelConfig
 from mtnerve.morphology import Morphology
+from mtnerve.precision import matmul_precision
 from mtnerve.walkers import WALKER_SPECS
 
 pytestmark = pytest.mark.skipif(shutil.which("g++") is None, reason="no C++ compiler to build the kernels")
@@ -59,11 +60,8 @@ def _random_plan(rng, d, nodes=(5, 4), slots=(3, 1), n_dst=9):
 STEPS = [(("a", "b"), ("a", "b"), ("a", "b")), (("a", "b"), ("a", "b"), ("b",)), (("a", "b"), ("a",), ("a", "b"))]
 
 
-@pytest.mark.parametrize("case", range(len(STEPS)))
-@pytest.mark.parametrize("seed", range(2))
-def test_propagation_step_matches_pytorch(cpp, case, seed):
-    """Values and the gradients of every input (states and weights) on both paths; the empty last
-    destination and the never-read message rows exercise the zero cases of the kernels."""
+def _step_case(case: int, seed: int):
+    """A random step of shape ``STEPS[case]`` and ``run(mode)`` → (outputs, gradients of every input)."""
     in_types, sources, dst_types = STEPS[case]
     d, nodes, slots = 8, {"a": 5, "b": 4}, {"a": 3, "b": 1}
     rng = np.random.default_rng(seed)
@@ -86,14 +84,95 @@ def test_propagation_step_matches_pytorch(cpp, case, seed):
         out = kernels.propagation_step(spec, dict(zip(in_types, leaves)), kernels.add_projections(weights), d)
         loss = sum((out[t] * torch.linspace(-1, 1, out[t].numel()).reshape(out[t].shape)).sum() for t in dst_types)
         loss.backward()
-        return [out[t].detach() for t in dst_types], [x.grad for x in leaves]
+        grads = [torch.zeros_like(x) if x.grad is None else x.grad for x in leaves]  # an unused weight: None or 0
+        return [out[t].detach() for t in dst_types], grads
 
+    return run
+
+
+@pytest.mark.parametrize("case", range(len(STEPS)))
+@pytest.mark.parametrize("seed", range(2))
+def test_propagation_step_matches_pytorch(cpp, case, seed):
+    """Values and the gradients of every input (states and weights) on both paths; the empty last
+    destination and the never-read message rows exercise the zero cases of the kernels."""
+    run = _step_case(case, seed)
     fused, fused_grads = run("cpp")
     ref, ref_grads = run("torch")
     for a, b in zip(fused, ref):
         _close(a, b)
-    for x, a, b in zip(inputs, fused_grads, ref_grads):  # an unused weight: None on one path, zeros on the other
-        _close(torch.zeros_like(x) if a is None else a, torch.zeros_like(x) if b is None else b)
+    for a, b in zip(fused_grads, ref_grads):
+        _close(a, b)
+
+
+needs_bf16 = pytest.mark.skipif(not kernels._bf16_units(), reason="no bfloat16 units on this CPU")
+
+
+@needs_bf16
+@pytest.mark.parametrize("case", range(len(STEPS)))
+def test_bf16_tables_under_bf16_precision_stay_close_to_float32(cpp, case):
+    """Under train.precision=bfloat16 the C++ step keeps its tables in bf16: the values and every
+    gradient stay within bf16 rounding of the exact float32 step (and are not the float32 result)."""
+    run = _step_case(case, 0)
+    ref, ref_grads = run("torch")
+    with matmul_precision("bfloat16"):
+        assert kernels.table_dtype() == torch.bfloat16
+        low, low_grads = run("cpp")
+    assert kernels.table_dtype() == torch.float32  # the precision context is gone
+    for a, b in zip(low + low_grads, ref + ref_grads):
+        assert a.dtype == torch.float32
+        _close(a, b, tol=3e-2)
+    assert any(not torch.equal(a, b) for a, b in zip(low, ref))
+
+
+def _bf16_pair(*shape, generator):
+    """A random bf16 tensor and the same values in float32."""
+    x = torch.randn(*shape, generator=generator).bfloat16()
+    return x, x.float()
+
+
+def _bf16_close(low: torch.Tensor, exact: torch.Tensor) -> None:
+    """``low`` is ``exact`` up to rounding to bf16 (8 significant bits) where it is a bf16 table."""
+    assert exact.dtype == torch.float32
+    _close(low.float(), exact, tol=2 ** -8 if low.dtype == torch.bfloat16 else 1e-5)
+
+
+@needs_bf16
+def test_kernels_on_bf16_tables_equal_float32_kernels_on_the_same_values(cpp):
+    """Each kernel on bf16 tables gives the float32 kernel's result on the same (bf16-exact) values,
+    up to the rounding of the tables it writes; its float32 outputs (states, bias sums) agree closely."""
+    ext = kernels.extension()
+    g = torch.Generator().manual_seed(3)
+    d, n, slots = 8, 6, 2
+    K = slots * d + 3 * d
+    G_b, G_f = _bf16_pair(n, K, generator=g)
+    gi_b, gi_f = _bf16_pair(n, 3 * d, generator=g)
+    h, b_ih, b_hh = torch.randn(n, d, generator=g), torch.randn(3 * d, generator=g), torch.randn(3 * d, generator=g)
+    low = ext.gru_gates_forward(gi_b, G_b, slots * d, h, b_ih, b_hh)
+    exact = ext.gru_gates_forward(gi_f, G_f, slots * d, h, b_ih, b_hh)
+    assert [x.dtype for x in low] == [torch.float32, torch.bfloat16, torch.bfloat16]  # h', then the saved gates
+    for a, b in zip(low, exact):
+        _bf16_close(a, b)
+
+    grad = torch.randn(n, d, generator=g)
+    rz_b, n_b = low[1], low[2]
+    dG_b, dG_f = torch.zeros_like(G_b), torch.zeros_like(G_f)
+    low = ext.gru_gates_backward(grad, G_b, slots * d, h, rz_b, n_b, b_hh, dG_b)
+    exact = ext.gru_gates_backward(grad, G_f, slots * d, h, rz_b.float(), n_b.float(), b_hh, dG_f)
+    for a, b in zip([*low, dG_b], [*exact, dG_f]):
+        _bf16_close(a, b)
+
+    plan, _, _ = _random_plan(np.random.default_rng(3), d, nodes=(n,), slots=(slots,), n_dst=5)
+    bias = [torch.randn(slots * d, generator=g)]
+    low = ext.tanh_aggregate_forward([G_b], [slots], bias, *plan.by_dst, d)
+    exact = ext.tanh_aggregate_forward([G_f], [slots], bias, *plan.by_dst, d)
+    _bf16_close(low, exact)
+    dm_b, dm_f = _bf16_pair(5, d, generator=g)
+    low = ext.tanh_aggregate_backward([G_b], [slots], bias, dm_b, *plan.by_src, d, [dG_b])
+    exact = ext.tanh_aggregate_backward([G_f], [slots], bias, dm_f, *plan.by_src, d, [dG_f])
+    _bf16_close(low[0], exact[0])
+    _bf16_close(dG_b, dG_f)
+    with pytest.raises(RuntimeError, match="dtype of the projection tables"):
+        ext.gru_gates_forward(gi_f, G_b, slots * d, h, b_ih, b_hh)
 
 
 def test_tanh_aggregate_reference_against_a_loop():

@@ -18,14 +18,22 @@
 //
 // Each is one pass over its rows forward and one backward (eager PyTorch: about ten ops forward and twenty
 // backward, each a full pass, plus the slices' concatenations). Bias gradients are summed in fixed row blocks
-// and then in block order, so results do not depend on the thread count. float32, contiguous, CPU only
-// (kernels.py checks and falls back to PyTorch otherwise).
+// and then in block order, so results do not depend on the thread count. CPU only, contiguous (kernels.py checks
+// and falls back to PyTorch otherwise).
+//
+// Tables (G, gi, the saved gates rz and n, the aggregated messages m, and their gradients dG, dgi, dm) are
+// float32, or all bfloat16 (the update under train.precision=bfloat16: half the bytes through memory, and the
+// matmuls that make and read them run on bf16 units). Arithmetic is float32 either way; states h, h' and
+// their gradients, biases and bias gradients stay float32. A bf16 store rounds to nearest even.
 
 #include <torch/extension.h>
 
 #include <ATen/Parallel.h>
 
 #include <cmath>
+#include <cstdint>
+#include <cstring>
+#include <type_traits>
 #include <vector>
 
 namespace {
@@ -34,9 +42,43 @@ constexpr int64_t kBlock = 256;  // rows per block of the bias-gradient sums
 
 inline float sigmoid(float x) { return 1.f / (1.f + std::exp(-x)); }
 
+// Table element access: float32 as is, bfloat16 (stored as its 16 bits) widened / rounded to nearest even.
+// Written as bit operations so that GCC vectorizes the loops that use them.
+using bf16 = uint16_t;
+inline float ld(const float* p) { return *p; }
+inline float ld(const bf16* p) {
+  const uint32_t u = static_cast<uint32_t>(*p) << 16;
+  float f;
+  std::memcpy(&f, &u, sizeof f);
+  return f;
+}
+inline void st(float* p, float v) { *p = v; }
+inline void st(bf16* p, float v) {
+  uint32_t u;
+  std::memcpy(&u, &v, sizeof u);
+  *p = static_cast<bf16>((u + 0x7FFFu + ((u >> 16) & 1u)) >> 16);  // quiet NaNs stay NaN
+}
+
+template <typename T>
+T* ptr(const torch::Tensor& t) {
+  if constexpr (std::is_same_v<T, float>) return t.data_ptr<float>();
+  else return reinterpret_cast<bf16*>(t.data_ptr<at::BFloat16>());
+}
+
+bool is_bf16(const torch::Tensor& t) { return t.scalar_type() == torch::kBFloat16; }
+
 void check(const torch::Tensor& t, const char* name) {
   TORCH_CHECK(t.device().is_cpu(), name, " must be a CPU tensor");
   TORCH_CHECK(t.scalar_type() == torch::kFloat32, name, " must be float32");
+  TORCH_CHECK(t.is_contiguous(), name, " must be contiguous");
+}
+
+// A table: float32 or bfloat16, as the step's first table (`like`) is.
+void check_table(const torch::Tensor& t, const torch::Tensor& like, const char* name) {
+  TORCH_CHECK(t.device().is_cpu(), name, " must be a CPU tensor");
+  TORCH_CHECK(t.scalar_type() == torch::kFloat32 || t.scalar_type() == torch::kBFloat16, name,
+              " must be float32 or bfloat16");
+  TORCH_CHECK(t.scalar_type() == like.scalar_type(), name, " must have the dtype of the projection tables");
   TORCH_CHECK(t.is_contiguous(), name, " must be contiguous");
 }
 
@@ -57,84 +99,84 @@ torch::Tensor reduce_blocks(const std::vector<float>& partial, int64_t n_blocks,
 
 // ------------------------------------------------------------------------------------------ GRU gates
 // gi (N, 3d); G (N, K) holds gh in columns [col, col + 3d); h (N, d); b_ih, b_hh (3d) → {h', rz (N, 2d), n (N, d)}.
+// gi, G, rz and n are tables (T); h, h' and the biases float32.
+template <typename T>
+void gru_forward_impl(const T* GI, const T* GH, int64_t K, const float* H, const float* BI, const float* BH, float* O,
+                      T* RZ, T* NN, int64_t N, int64_t d) {
+  at::parallel_for(0, N, 128, [&](int64_t begin, int64_t end) {
+    std::vector<float> rz(2 * d);
+    for (int64_t i = begin; i < end; ++i) {
+      const T* gi_ = GI + i * 3 * d;
+      const T* gh_ = GH + i * K;
+      const float* h_ = H + i * d;
+      T* rz_ = RZ + i * 2 * d;
+      T* n_ = NN + i * d;
+      float* o_ = O + i * d;
+#pragma omp simd
+      for (int64_t j = 0; j < 2 * d; ++j) {
+        rz[j] = sigmoid(ld(gi_ + j) + BI[j] + ld(gh_ + j) + BH[j]);
+        st(rz_ + j, rz[j]);
+      }
+#pragma omp simd
+      for (int64_t j = 0; j < d; ++j) {
+        const float n = std::tanh(ld(gi_ + 2 * d + j) + BI[2 * d + j] + rz[j] * (ld(gh_ + 2 * d + j) + BH[2 * d + j]));
+        st(n_ + j, n);
+        o_[j] = n + rz[d + j] * (h_[j] - n);
+      }
+    }
+  });
+}
+
 std::vector<torch::Tensor> gru_gates_forward(const torch::Tensor& gi, const torch::Tensor& G, int64_t col,
                                              const torch::Tensor& h, const torch::Tensor& b_ih,
                                              const torch::Tensor& b_hh) {
-  check(gi, "gi"), check(G, "G"), check(h, "h"), check(b_ih, "b_ih"), check(b_hh, "b_hh");
+  check_table(G, G, "G"), check_table(gi, G, "gi"), check(h, "h"), check(b_ih, "b_ih"), check(b_hh, "b_hh");
   const int64_t N = h.size(0), d = h.size(1), K = G.size(1);
   TORCH_CHECK(gi.dim() == 2 && gi.size(0) == N && gi.size(1) == 3 * d, "gi must be (N, 3d)");
   TORCH_CHECK(G.dim() == 2 && G.size(0) == N && col >= 0 && col + 3 * d <= K, "G must hold gh in [col, col + 3d)");
   TORCH_CHECK(b_ih.numel() == 3 * d && b_hh.numel() == 3 * d, "biases must have 3d entries");
   auto out = torch::empty_like(h);
-  auto rz = torch::empty({N, 2 * d}, h.options());
-  auto nn = torch::empty_like(h);
-  const float *GI = gi.data_ptr<float>(), *GH = G.data_ptr<float>() + col, *H = h.data_ptr<float>();
-  const float *BI = b_ih.data_ptr<float>(), *BH = b_hh.data_ptr<float>();
-  float *O = out.data_ptr<float>(), *RZ = rz.data_ptr<float>(), *NN = nn.data_ptr<float>();
-  at::parallel_for(0, N, 128, [&](int64_t begin, int64_t end) {
-    for (int64_t i = begin; i < end; ++i) {
-      const float* gi_ = GI + i * 3 * d;
-      const float* gh_ = GH + i * K;
-      const float* h_ = H + i * d;
-      float* rz_ = RZ + i * 2 * d;
-      float* n_ = NN + i * d;
-      float* o_ = O + i * d;
-#pragma omp simd
-      for (int64_t j = 0; j < 2 * d; ++j) rz_[j] = sigmoid(gi_[j] + BI[j] + gh_[j] + BH[j]);
-#pragma omp simd
-      for (int64_t j = 0; j < d; ++j) {
-        const float n = std::tanh(gi_[2 * d + j] + BI[2 * d + j] + rz_[j] * (gh_[2 * d + j] + BH[2 * d + j]));
-        n_[j] = n;
-        o_[j] = n + rz_[d + j] * (h_[j] - n);
-      }
-    }
-  });
+  auto rz = torch::empty({N, 2 * d}, G.options());
+  auto nn = torch::empty({N, d}, G.options());
+  const float *H = h.data_ptr<float>(), *BI = b_ih.data_ptr<float>(), *BH = b_hh.data_ptr<float>();
+  if (is_bf16(G))
+    gru_forward_impl(ptr<bf16>(gi), ptr<bf16>(G) + col, K, H, BI, BH, out.data_ptr<float>(), ptr<bf16>(rz),
+                     ptr<bf16>(nn), N, d);
+  else
+    gru_forward_impl(ptr<float>(gi), ptr<float>(G) + col, K, H, BI, BH, out.data_ptr<float>(), ptr<float>(rz),
+                     ptr<float>(nn), N, d);
   return {out, rz, nn};
 }
 
-// grad (N, d) of h' → writes d(gh) into dG[:, col:col + 3d]; returns {dgi (N, 3d), dh (N, d), db_ih, db_hh},
-// where dh is only the direct path z * grad.
-std::vector<torch::Tensor> gru_gates_backward(const torch::Tensor& grad, const torch::Tensor& G, int64_t col,
-                                              const torch::Tensor& h, const torch::Tensor& rz, const torch::Tensor& nn,
-                                              const torch::Tensor& b_hh, torch::Tensor dG) {
-  check(grad, "grad"), check(G, "G"), check(h, "h"), check(rz, "rz"), check(nn, "n"), check(b_hh, "b_hh");
-  check(dG, "dG");
-  const int64_t N = h.size(0), d = h.size(1), K = G.size(1);
-  TORCH_CHECK(grad.sizes() == h.sizes() && nn.sizes() == h.sizes(), "grad and n must be shaped like h");
-  TORCH_CHECK(rz.size(0) == N && rz.size(1) == 2 * d, "rz must be (N, 2d)");
-  TORCH_CHECK(dG.sizes() == G.sizes() && col >= 0 && col + 3 * d <= K, "dG must be shaped like G");
-  auto dgi = torch::empty({N, 3 * d}, h.options());
-  auto dh = torch::empty_like(h);
+template <typename T>
+void gru_backward_impl(const float* G_, const T* GHN, int64_t K, const float* H, const T* RZ, const T* NN,
+                       const float* BHN, T* DGI, T* DGH, float* DH, float* partial, int64_t N, int64_t d) {
   const int64_t n_blocks = (N + kBlock - 1) / kBlock;
-  std::vector<float> partial(n_blocks * 4 * d, 0.f);  // per block: db_ih (3d) then db_hn (d)
-  const float *G_ = grad.data_ptr<float>(), *GHN = G.data_ptr<float>() + col + 2 * d, *H = h.data_ptr<float>();
-  const float *RZ = rz.data_ptr<float>(), *NN = nn.data_ptr<float>(), *BHN = b_hh.data_ptr<float>() + 2 * d;
-  float *DGI = dgi.data_ptr<float>(), *DGH = dG.data_ptr<float>() + col, *DH = dh.data_ptr<float>();
   at::parallel_for(0, n_blocks, 1, [&](int64_t b0, int64_t b1) {
     for (int64_t blk = b0; blk < b1; ++blk) {
-      float* acc = partial.data() + blk * 4 * d;
+      float* acc = partial + blk * 4 * d;
       for (int64_t i = blk * kBlock; i < std::min(N, (blk + 1) * kBlock); ++i) {
         const float* g_ = G_ + i * d;
-        const float* ghn = GHN + i * K;
+        const T* ghn = GHN + i * K;
         const float* h_ = H + i * d;
-        const float* r_ = RZ + i * 2 * d;
-        const float* z_ = r_ + d;
-        const float* n_ = NN + i * d;
-        float* dgi_ = DGI + i * 3 * d;
-        float* dgh_ = DGH + i * K;
+        const T* r_ = RZ + i * 2 * d;
+        const T* z_ = r_ + d;
+        const T* n_ = NN + i * d;
+        T* dgi_ = DGI + i * 3 * d;
+        T* dgh_ = DGH + i * K;
         float* dh_ = DH + i * d;
 #pragma omp simd
         for (int64_t j = 0; j < d; ++j) {
-          const float g = g_[j], r = r_[j], z = z_[j], n = n_[j];
+          const float g = g_[j], r = ld(r_ + j), z = ld(z_ + j), n = ld(n_ + j);
           const float dn = g * (1.f - z) * (1.f - n * n);  // d/d(gi_n + b_in), the tanh's pre-activation
           const float dz = g * (h_[j] - n) * z * (1.f - z);
-          const float dr = dn * (ghn[j] + BHN[j]) * r * (1.f - r);
-          dgi_[j] = dr;
-          dgh_[j] = dr;
-          dgi_[d + j] = dz;
-          dgh_[d + j] = dz;
-          dgi_[2 * d + j] = dn;
-          dgh_[2 * d + j] = dn * r;
+          const float dr = dn * (ld(ghn + j) + BHN[j]) * r * (1.f - r);
+          st(dgi_ + j, dr);
+          st(dgh_ + j, dr);
+          st(dgi_ + d + j, dz);
+          st(dgh_ + d + j, dz);
+          st(dgi_ + 2 * d + j, dn);
+          st(dgh_ + 2 * d + j, dn * r);
           dh_[j] = g * z;
           acc[j] += dr;
           acc[d + j] += dz;
@@ -144,6 +186,30 @@ std::vector<torch::Tensor> gru_gates_backward(const torch::Tensor& grad, const t
       }
     }
   });
+}
+
+// grad (N, d) of h' → writes d(gh) into dG[:, col:col + 3d]; returns {dgi (N, 3d), dh (N, d), db_ih, db_hh},
+// where dh is only the direct path z * grad. G, rz, n, dG and dgi are tables (T); the rest float32.
+std::vector<torch::Tensor> gru_gates_backward(const torch::Tensor& grad, const torch::Tensor& G, int64_t col,
+                                              const torch::Tensor& h, const torch::Tensor& rz, const torch::Tensor& nn,
+                                              const torch::Tensor& b_hh, torch::Tensor dG) {
+  check(grad, "grad"), check_table(G, G, "G"), check(h, "h"), check_table(rz, G, "rz"), check_table(nn, G, "n");
+  check(b_hh, "b_hh"), check_table(dG, G, "dG");
+  const int64_t N = h.size(0), d = h.size(1), K = G.size(1);
+  TORCH_CHECK(grad.sizes() == h.sizes() && nn.sizes() == h.sizes(), "grad and n must be shaped like h");
+  TORCH_CHECK(rz.size(0) == N && rz.size(1) == 2 * d, "rz must be (N, 2d)");
+  TORCH_CHECK(dG.sizes() == G.sizes() && col >= 0 && col + 3 * d <= K, "dG must be shaped like G");
+  auto dgi = torch::empty({N, 3 * d}, G.options());
+  auto dh = torch::empty_like(h);
+  const int64_t n_blocks = (N + kBlock - 1) / kBlock;
+  std::vector<float> partial(n_blocks * 4 * d, 0.f);  // per block: db_ih (3d) then db_hn (d)
+  const float *G_ = grad.data_ptr<float>(), *H = h.data_ptr<float>(), *BHN = b_hh.data_ptr<float>() + 2 * d;
+  if (is_bf16(G))
+    gru_backward_impl(G_, ptr<bf16>(G) + col + 2 * d, K, H, ptr<bf16>(rz), ptr<bf16>(nn), BHN, ptr<bf16>(dgi),
+                      ptr<bf16>(dG) + col, dh.data_ptr<float>(), partial.data(), N, d);
+  else
+    gru_backward_impl(G_, ptr<float>(G) + col + 2 * d, K, H, ptr<float>(rz), ptr<float>(nn), BHN, ptr<float>(dgi),
+                      ptr<float>(dG) + col, dh.data_ptr<float>(), partial.data(), N, d);
   auto sums = reduce_blocks(partial, n_blocks, 4 * d, h.options());
   auto db_ih = sums.slice(0, 0, 3 * d).clone();
   auto db_hh = torch::cat({sums.slice(0, 0, 2 * d), sums.slice(0, 3 * d, 4 * d)});  // r, z as db_ih; n its own
@@ -154,19 +220,23 @@ std::vector<torch::Tensor> gru_gates_backward(const torch::Tensor& grad, const t
 // The message rows of the tables: table s is (N_s, K_s); its first k_s * d columns are k_s slots of width d.
 // Flat row u (over all tables in order) → table s, local row r = node * k_s + slot.
 struct Rows {
-  std::vector<const float*> base, bias;
+  std::vector<void*> base;
+  std::vector<const float*> bias;
   std::vector<int64_t> start, slots, ld, bias_start;  // start and bias_start end with the totals
+  bool bf16 = false;
 
   Rows(const std::vector<torch::Tensor>& tables, const std::vector<int64_t>& k, const std::vector<torch::Tensor>& biases,
        int64_t d) {
+    TORCH_CHECK(!tables.empty(), "no projection tables");
     TORCH_CHECK(tables.size() == k.size() && tables.size() == biases.size(), "one slot count and bias per table");
+    bf16 = is_bf16(tables[0]);
     int64_t acc = 0, bacc = 0;
     for (size_t s = 0; s < tables.size(); ++s) {
-      check(tables[s], "projection table"), check(biases[s], "message bias");
+      check_table(tables[s], tables[0], "projection table"), check(biases[s], "message bias");
       TORCH_CHECK(tables[s].dim() == 2 && k[s] >= 0 && k[s] * d <= tables[s].size(1),
                   "a projection table must hold k * d message columns first");
       TORCH_CHECK(biases[s].numel() == k[s] * d, "a message bias must have k * d entries");
-      base.push_back(tables[s].data_ptr<float>());
+      base.push_back(tables[s].data_ptr());
       bias.push_back(biases[s].data_ptr<float>());
       slots.push_back(k[s]);
       ld.push_back(tables[s].size(1));
@@ -187,62 +257,114 @@ struct Rows {
   // Offset of row r of table s inside the table, and of its bias slot.
   int64_t offset(int s, int64_t r, int64_t d) const { return (r / slots[s]) * ld[s] + (r % slots[s]) * d; }
   int64_t bias_offset(int s, int64_t r, int64_t d) const { return (r % slots[s]) * d; }
+  template <typename T>
+  T* table(int s) const { return static_cast<T*>(base[s]); }
 };
 
+template <typename T>
+void aggregate_forward_impl(const Rows& rows, const int64_t* IP, const int64_t* S, const float* W, T* O, int64_t n_dst,
+                            int64_t d) {
+  at::parallel_for(0, n_dst, 256, [&](int64_t begin, int64_t end) {
+    std::vector<float> o(d);
+    for (int64_t v = begin; v < end; ++v) {
+#pragma omp simd
+      for (int64_t j = 0; j < d; ++j) o[j] = 0.f;
+      for (int64_t e = IP[v]; e < IP[v + 1]; ++e) {
+        const int s = rows.source_of(S[e]);
+        const int64_t r = S[e] - rows.start[s];
+        const T* p = rows.table<T>(s) + rows.offset(s, r, d);
+        const float* b = rows.bias[s] + rows.bias_offset(s, r, d);
+        const float w = W[e];
+#pragma omp simd
+        for (int64_t j = 0; j < d; ++j) o[j] += w * std::tanh(ld(p + j) + b[j]);
+      }
+      T* out = O + v * d;
+#pragma omp simd
+      for (int64_t j = 0; j < d; ++j) st(out + j, o[j]);
+    }
+  });
+}
+
+// → (n_dst, d) in the tables' dtype.
 torch::Tensor tanh_aggregate_forward(const std::vector<torch::Tensor>& tables, const std::vector<int64_t>& k,
                                      const std::vector<torch::Tensor>& biases, const torch::Tensor& indptr,
                                      const torch::Tensor& src, const torch::Tensor& weight, int64_t d) {
   check_index(indptr, "indptr"), check_index(src, "src"), check(weight, "weight");
   const Rows rows(tables, k, biases, d);
   const int64_t n_dst = indptr.numel() - 1;
-  auto out = torch::empty({n_dst, d}, weight.options());
+  auto out = torch::empty({n_dst, d}, tables[0].options());
   const int64_t* IP = indptr.data_ptr<int64_t>();
   const int64_t* S = src.data_ptr<int64_t>();
   const float* W = weight.data_ptr<float>();
-  float* O = out.data_ptr<float>();
   TORCH_CHECK(IP[0] == 0 && IP[n_dst] == src.numel() && weight.numel() == src.numel(), "malformed CSR");
   for (int64_t e = 0; e < src.numel(); ++e)
     TORCH_CHECK(S[e] >= 0 && S[e] < rows.total(), "message row index ", S[e], " out of range");
-  at::parallel_for(0, n_dst, 256, [&](int64_t begin, int64_t end) {
-    for (int64_t v = begin; v < end; ++v) {
-      float* o = O + v * d;
-#pragma omp simd
-      for (int64_t j = 0; j < d; ++j) o[j] = 0.f;
-      for (int64_t e = IP[v]; e < IP[v + 1]; ++e) {
-        const int s = rows.source_of(S[e]);
-        const int64_t r = S[e] - rows.start[s];
-        const float* p = rows.base[s] + rows.offset(s, r, d);
-        const float* b = rows.bias[s] + rows.bias_offset(s, r, d);
-        const float w = W[e];
-#pragma omp simd
-        for (int64_t j = 0; j < d; ++j) o[j] += w * std::tanh(p[j] + b[j]);
-      }
-    }
-  });
+  if (rows.bf16)
+    aggregate_forward_impl(rows, IP, S, W, ptr<bf16>(out), n_dst, d);
+  else
+    aggregate_forward_impl(rows, IP, S, W, ptr<float>(out), n_dst, d);
   return out;
 }
 
+template <typename T>
+void aggregate_backward_impl(const Rows& rows, const std::vector<T*>& gbase, const int64_t* IP, const int64_t* D,
+                             const float* W, const T* G, float* partial, int64_t width, int64_t d) {
+  const int64_t n_blocks = (rows.total() + kBlock - 1) / kBlock;
+  at::parallel_for(0, n_blocks, 1, [&](int64_t b0, int64_t b1) {
+    std::vector<float> a(d);
+    for (int64_t blk = b0; blk < b1; ++blk) {
+      float* acc = partial + blk * width;
+      for (int64_t u = blk * kBlock; u < std::min(rows.total(), (blk + 1) * kBlock); ++u) {
+        const int s = rows.source_of(u);
+        const int64_t r = u - rows.start[s];
+        T* out = gbase[s] + rows.offset(s, r, d);
+        if (IP[u] == IP[u + 1]) {
+#pragma omp simd
+          for (int64_t j = 0; j < d; ++j) st(out + j, 0.f);
+          continue;
+        }
+#pragma omp simd
+        for (int64_t j = 0; j < d; ++j) a[j] = 0.f;
+        for (int64_t e = IP[u]; e < IP[u + 1]; ++e) {
+          const T* g = G + D[e] * d;
+          const float w = W[e];
+#pragma omp simd
+          for (int64_t j = 0; j < d; ++j) a[j] += w * ld(g + j);
+        }
+        const T* p = rows.table<T>(s) + rows.offset(s, r, d);
+        const float* b = rows.bias[s] + rows.bias_offset(s, r, d);
+        float* bacc = acc + rows.bias_start[s] + rows.bias_offset(s, r, d);
+#pragma omp simd
+        for (int64_t j = 0; j < d; ++j) {
+          const float t = std::tanh(ld(p + j) + b[j]);
+          const float dp = a[j] * (1.f - t * t);
+          st(out + j, dp);
+          bacc[j] += dp;
+        }
+      }
+    }
+  });
+}
+
 // grad (n_dst, d) → writes each message row's gradient into the message columns of grads[s] (shaped like
-// tables[s]); returns the message biases' gradients, one (k_s * d,) per table.
+// tables[s]); returns the message biases' gradients, one (k_s * d,) per table. grad and grads are tables.
 std::vector<torch::Tensor> tanh_aggregate_backward(const std::vector<torch::Tensor>& tables, const std::vector<int64_t>& k,
                                                    const std::vector<torch::Tensor>& biases, const torch::Tensor& grad,
                                                    const torch::Tensor& indptr_t, const torch::Tensor& dst,
                                                    const torch::Tensor& weight_t, int64_t d,
                                                    const std::vector<torch::Tensor>& grads) {
-  check(grad, "grad"), check(weight_t, "weight"), check_index(indptr_t, "indptr"), check_index(dst, "dst");
+  check(weight_t, "weight"), check_index(indptr_t, "indptr"), check_index(dst, "dst");
   const Rows rows(tables, k, biases, d);
+  check_table(grad, tables[0], "grad");
   TORCH_CHECK(grads.size() == tables.size(), "one gradient table per table");
-  std::vector<float*> gbase;
   for (size_t s = 0; s < tables.size(); ++s) {
-    check(grads[s], "gradient table");
+    check_table(grads[s], tables[0], "gradient table");
     TORCH_CHECK(grads[s].sizes() == tables[s].sizes(), "a gradient table must be shaped like its table");
-    gbase.push_back(grads[s].data_ptr<float>());
   }
   TORCH_CHECK(indptr_t.numel() == rows.total() + 1, "transposed CSR must have one row per message row");
   const int64_t* IP = indptr_t.data_ptr<int64_t>();
   const int64_t* D = dst.data_ptr<int64_t>();
   const float* W = weight_t.data_ptr<float>();
-  const float* G = grad.data_ptr<float>();
   const int64_t n_dst = grad.size(0);
   TORCH_CHECK(grad.dim() == 2 && grad.size(1) == d, "grad must be (n_dst, d)");
   TORCH_CHECK(IP[0] == 0 && IP[rows.total()] == dst.numel() && weight_t.numel() == dst.numel(), "malformed CSR");
@@ -251,41 +373,16 @@ std::vector<torch::Tensor> tanh_aggregate_backward(const std::vector<torch::Tens
   const int64_t width = rows.bias_start.back();
   const int64_t n_blocks = (rows.total() + kBlock - 1) / kBlock;
   std::vector<float> partial(n_blocks * width, 0.f);
-  at::parallel_for(0, n_blocks, 1, [&](int64_t b0, int64_t b1) {
-    std::vector<float> a(d);
-    for (int64_t blk = b0; blk < b1; ++blk) {
-      float* acc = partial.data() + blk * width;
-      for (int64_t u = blk * kBlock; u < std::min(rows.total(), (blk + 1) * kBlock); ++u) {
-        const int s = rows.source_of(u);
-        const int64_t r = u - rows.start[s];
-        float* out = gbase[s] + rows.offset(s, r, d);
-        if (IP[u] == IP[u + 1]) {
-#pragma omp simd
-          for (int64_t j = 0; j < d; ++j) out[j] = 0.f;
-          continue;
-        }
-#pragma omp simd
-        for (int64_t j = 0; j < d; ++j) a[j] = 0.f;
-        for (int64_t e = IP[u]; e < IP[u + 1]; ++e) {
-          const float* g = G + D[e] * d;
-          const float w = W[e];
-#pragma omp simd
-          for (int64_t j = 0; j < d; ++j) a[j] += w * g[j];
-        }
-        const float* p = rows.base[s] + rows.offset(s, r, d);
-        const float* b = rows.bias[s] + rows.bias_offset(s, r, d);
-        float* bacc = acc + rows.bias_start[s] + rows.bias_offset(s, r, d);
-#pragma omp simd
-        for (int64_t j = 0; j < d; ++j) {
-          const float t = std::tanh(p[j] + b[j]);
-          const float dp = a[j] * (1.f - t * t);
-          out[j] = dp;
-          bacc[j] += dp;
-        }
-      }
-    }
-  });
-  auto sums = reduce_blocks(partial, n_blocks, width, grad.options());
+  if (rows.bf16) {
+    std::vector<bf16*> gbase;
+    for (const auto& g : grads) gbase.push_back(ptr<bf16>(g));
+    aggregate_backward_impl(rows, gbase, IP, D, W, ptr<bf16>(grad), partial.data(), width, d);
+  } else {
+    std::vector<float*> gbase;
+    for (const auto& g : grads) gbase.push_back(ptr<float>(g));
+    aggregate_backward_impl(rows, gbase, IP, D, W, ptr<float>(grad), partial.data(), width, d);
+  }
+  auto sums = reduce_blocks(partial, n_blocks, width, weight_t.options());
   std::vector<torch::Tensor> bias_grads;
   for (size_t s = 0; s < tables.size(); ++s)
     bias_grads.push_back(sums.slice(0, rows.bias_start[s], rows.bias_start[s + 1]).clone());

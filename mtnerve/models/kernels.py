@@ -11,8 +11,12 @@ backward. :func:`propagation_step` runs a step as one matmul per node type for i
   (:class:`AggregationPlan`, both directions, so no atomics and no scatter target);
 - ``nn.GRUCell``'s gates and biases, writing their gradients straight into the projection's.
 
-The matmuls stay with PyTorch (oneDNN), so ``train.precision=bfloat16`` still applies to them.
-``tools/bench_update.py`` measures the gain against the PyTorch path.
+The matmuls stay with PyTorch (oneDNN). Under ``train.precision=bfloat16`` (float32 matmul precision
+"medium", on a CPU with bf16 units; :func:`table_dtype`) the C++ path goes further than rounding the
+matmuls' inputs: the step's tables (the projections, ``gi``, the saved gates, the aggregated messages
+and all their gradients) are stored in bfloat16, so the matmuls read and write bf16 (on AMX units) and
+the memory-bound kernels move half the bytes; the kernels compute in float32, and the node states,
+biases and every parameter gradient stay float32. ``tools/bench_update.py`` measures both paths.
 
 The kernels are compiled on first use with ``torch.utils.cpp_extension`` (g++ and ninja, about
 30 s once; cached in ``~/.cache/torch_extensions``), with ``-march=native`` and a build name keyed to
@@ -48,6 +52,7 @@ _SOURCE = Path(__file__).with_name("kernels.cpp")
 _mode = os.environ.get("MTNERVE_KERNELS", "auto")
 _ext = None
 _build_error: str | None = None
+_BF16: bool | None = None  # whether oneDNN has bf16 units here (checked once)
 
 
 class KernelBuildError(RuntimeError):
@@ -121,6 +126,26 @@ def extension():
 
 def _fast(*tensors: Tensor) -> bool:
     return all(t.device.type == "cpu" and t.dtype == torch.float32 for t in tensors) and extension() is not None
+
+
+def _bf16_units() -> bool:
+    global _BF16
+    if _BF16 is None:
+        try:
+            _BF16 = bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
+        except (AttributeError, RuntimeError):
+            _BF16 = False
+    return _BF16
+
+
+
+def table_dtype() -> torch.dtype:
+    """The dtype of the C++ path's tables: bfloat16 while float32 matmuls run at bf16 precision
+    (``torch.get_float32_matmul_precision() == "medium"``, i.e. ``train.precision=bfloat16`` in the PPO
+    update) on a CPU with bf16 units, else float32. See the module docstring."""
+    if torch.get_float32_matmul_precision() == "medium" and _bf16_units():
+        return torch.bfloat16
+    return torch.float32
 
 
 # ---------------------------------------------------------------------- the PyTorch path
@@ -260,8 +285,16 @@ class _Step(torch.autograd.Function):
         stacked = [x.contiguous() for x in tensors[n_in : 2 * n_in]]
         b_msg = [x.contiguous() for x in tensors[2 * n_in : 2 * n_in + n_src]]
         per_dst = [x.contiguous() for x in tensors[2 * n_in + n_src :]]
+        w_ih = per_dst[0::3]
+        dtype = table_dtype()
+        if dtype != torch.float32:  # the matmuls' operands in the tables' dtype (outputs follow)
+            hx = [x.to(dtype) for x in h]
+            stacked = [w.to(dtype) for w in stacked]
+            w_ih = [w.to(dtype) for w in w_ih]
+        else:
+            hx = h
         idx = {t: i for i, t in enumerate(spec.in_types)}
-        G = [torch.mm(x, w.t()) for x, w in zip(h, stacked)]  # (N_t, K_t): [messages | gh]
+        G = [torch.mm(x, w.t()) for x, w in zip(hx, stacked)]  # (N_t, K_t): [messages | gh]
         agg = spec.aggregation
         m_all = _ext.tanh_aggregate_forward(
             [G[idx[t]] for t in spec.sources], [spec.slots[t] for t in spec.sources], b_msg, *agg.by_dst, d
@@ -269,12 +302,12 @@ class _Step(torch.autograd.Function):
         m = m_all.split(list(spec.sizes))
         outs, saved_gates = [], []
         for j, u in enumerate(spec.dst_types):
-            w_ih, b_ih, b_hh = per_dst[3 * j : 3 * j + 3]
-            gi = torch.mm(m[j], w_ih.t())
+            _, b_ih, b_hh = per_dst[3 * j : 3 * j + 3]
+            gi = torch.mm(m[j], w_ih[j].t())
             out, rz, n = _ext.gru_gates_forward(gi, G[idx[u]], spec.slots[u] * d, h[idx[u]], b_ih, b_hh)
             outs.append(out)
             saved_gates += [rz, n]
-        ctx.save_for_backward(*h, *stacked, *b_msg, *per_dst, *G, m_all, *saved_gates)
+        ctx.save_for_backward(*h, *hx, *stacked, *b_msg, *w_ih, *per_dst, *G, m_all, *saved_gates)
         ctx.spec, ctx.d = spec, d
         return tuple(outs)
 
@@ -286,8 +319,10 @@ class _Step(torch.autograd.Function):
         n_in, n_src, n_dst = len(spec.in_types), len(spec.sources), len(spec.dst_types)
         saved = list(ctx.saved_tensors)
         h, saved = saved[:n_in], saved[n_in:]
-        stacked, saved = saved[:n_in], saved[n_in:]
+        hx, saved = saved[:n_in], saved[n_in:]  # h in the tables' dtype (h itself for float32)
+        stacked, saved = saved[:n_in], saved[n_in:]  # likewise
         b_msg, saved = saved[:n_src], saved[n_src:]
+        w_ih, saved = saved[:n_dst], saved[n_dst:]  # likewise
         per_dst, saved = saved[: 3 * n_dst], saved[3 * n_dst :]
         G, saved = saved[:n_in], saved[n_in:]
         m_all, gates = saved[0], saved[1:]
@@ -304,15 +339,15 @@ class _Step(torch.autograd.Function):
         m = m_all.split(list(spec.sizes))
         direct, d_dst = {}, []
         for j, u in enumerate(spec.dst_types):
-            w_ih, _, b_hh = per_dst[3 * j : 3 * j + 3]
+            _, _, b_hh = per_dst[3 * j : 3 * j + 3]
             g = grads[j] if grads[j] is not None else torch.zeros_like(h[idx[u]])
             rz, n = gates[2 * j], gates[2 * j + 1]
             dgi, dh, db_ih, db_hh = _ext.gru_gates_backward(
                 g.contiguous(), G[idx[u]], spec.slots[u] * d, h[idx[u]], rz, n, b_hh, dG[idx[u]]
             )
-            torch.mm(dgi, w_ih, out=dm[j])
+            torch.mm(dgi, w_ih[j], out=dm[j])
             direct[u] = dh
-            d_dst += [dgi.t().mm(m[j]), db_ih, db_hh]
+            d_dst += [dgi.t().mm(m[j]).float(), db_ih, db_hh]
         agg = spec.aggregation
         d_bmsg = _ext.tanh_aggregate_backward(
             [G[idx[t]] for t in spec.sources], [spec.slots[t] for t in spec.sources], b_msg, dm_all,
@@ -320,6 +355,11 @@ class _Step(torch.autograd.Function):
         )  # fmt: skip
         d_h, d_stacked = [], []
         for t, i in idx.items():
-            d_h.append(torch.addmm(direct[t], dG[i], stacked[i]) if t in direct else dG[i].mm(stacked[i]))
-            d_stacked.append(dG[i].t().mm(h[i]))
+            if t not in direct:
+                d_h.append(dG[i].mm(stacked[i]).float())
+            elif dG[i].dtype == torch.float32:
+                d_h.append(torch.addmm(direct[t], dG[i], stacked[i]))
+            else:
+                d_h.append(direct[t].add_(dG[i].mm(stacked[i])))
+            d_stacked.append(dG[i].t().mm(hx[i]).float())
         return (None, None, *d_h, *d_stacked, *d_bmsg, *d_dst)
