@@ -2,8 +2,9 @@
 #   mtnerve train --config configs/nervenet_multitask.yaml
 # NerveNet computed a gradient per task on a minibatch of 64 and averaged them; one mixed
 # minibatch of 64 samples per body (5 x 64 = 320) with the per-task average (task_weighting: task)
-# is the same estimator in one backward pass. 2 envs x 1024 steps = 2048 samples per body per
-# iteration, close to the paper's 2050 timesteps per batch.
+# is the same estimator in one backward pass. 8 envs x 256 steps = 2048 samples per body per
+# iteration, close to the paper's 2050 timesteps per batch (and the single-task configs' 2 x 1024);
+# 8 envs rather than 2 share each control step's one batched policy forward four times wider.
 model:
   kind: nervenet
   hidden: 64
@@ -13,9 +14,9 @@ model:
   value: mlp
 env:
   walkers: [HalfHumanoid, Hopper, Horse, Ostrich, Wolf]
-  envs_per_walker: 2
+  envs_per_walker: 8
 ppo:
-  steps_per_env: 1024
+  steps_per_env: 256
   epochs: 10
   minibatch_size: 320
   gamma: 0.99
