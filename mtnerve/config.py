@@ -105,6 +105,9 @@ class TrainConfig:
         per env) and gain nothing from more threads, while idle OpenMP workers spin against the
         single-threaded MuJoCo stepping: with 2 update threads on the 2-core dev machine, a 1-thread
         rollout made training 8% faster (``tools/bench_training.py --threads 2``).
+    env_threads: Python threads stepping the environments (MuJoCo releases the GIL while it
+        integrates, so their physics overlaps; see :class:`mtnerve.ppo.rollout.EnvStepper`). The
+        rollout is the same for any value. Worth setting to the number of cores the run may use.
     progress: show a tqdm progress bar.
     precision: "float32", or "bfloat16" to run every float32 matmul of the PPO update (any model,
         forward and backward) with bfloat16 inputs and float32 accumulation inside oneDNN; tensors,
@@ -116,6 +119,7 @@ class TrainConfig:
     seed: int = 0
     torch_threads: int = 1
     rollout_threads: int = 1
+    env_threads: int = 1
     checkpoint_every: int = 10
     keep_checkpoints: int = 3
     progress: bool = True
@@ -255,6 +259,7 @@ def _check_values(cfg: Config) -> None:
     need(t.total_steps > 0, "train.total_steps", f"must be a positive number of env steps, got {t.total_steps}")
     need(t.torch_threads > 0, "train.torch_threads", f"must be positive, got {t.torch_threads}")
     need(t.rollout_threads > 0, "train.rollout_threads", f"must be positive, got {t.rollout_threads}")
+    need(t.env_threads > 0, "train.env_threads", f"must be positive, got {t.env_threads}")
     need(t.checkpoint_every > 0, "train.checkpoint_every", f"must be positive, got {t.checkpoint_every}")
     need(t.keep_checkpoints > 0, "train.keep_checkpoints", f"must be positive, got {t.keep_checkpoints}")
     need(t.seed >= 0, "train.seed", f"must be non-negative, got {t.seed}")

@@ -45,7 +45,7 @@ from mtnerve.ppo.buffer import RolloutBuffer
 from mtnerve.ppo.gae import compute_gae
 from mtnerve.ppo.normalizer import ObsNormalizer, RewardScaler
 from mtnerve.ppo.ppo import NonFiniteError, PPOUpdater
-from mtnerve.ppo.rollout import TaskEnvs, collect_rollout, make_env_fn, task_names
+from mtnerve.ppo.rollout import EnvStepper, TaskEnvs, collect_rollout, make_env_fn, task_names
 
 EPISODE_WINDOW = 10  # per-walker returns are the mean of the last this-many finished episodes
 
@@ -227,6 +227,7 @@ def train(
         for task, saved in zip(tasks, ckpt["envs"], strict=True):
             task.load_state_dict(saved)
 
+    stepper = EnvStepper(tasks, cfg.train.env_threads)
     wb = _wandb_run(cfg, run_dir)
     bar = tqdm(total=total_steps, initial=global_step, unit="step", disable=not cfg.train.progress, dynamic_ncols=True)
     start_time, start_step = time.perf_counter(), global_step
@@ -238,7 +239,7 @@ def train(
             steps = min(T, steps_per_env_total - iteration * T)
             lr = updater.start_iteration(global_step / total_steps)
             torch.set_num_threads(cfg.train.rollout_threads)
-            times = collect_rollout(policy, tasks, buffer, obs_norm, reward_scaler, steps)
+            times = collect_rollout(policy, tasks, buffer, obs_norm, reward_scaler, steps, stepper)
             torch.set_num_threads(cfg.train.torch_threads)
             adv, ret = compute_gae(
                 buffer.rewards[:steps],
@@ -297,6 +298,7 @@ def train(
             bar.set_postfix(sps=f"{(global_step - start_step) / (time.perf_counter() - start_time):.0f}", **recent)
     finally:
         bar.close()
+        stepper.close()
         for task in tasks:
             task.close()
         if wb is not None:

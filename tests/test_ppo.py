@@ -140,6 +140,42 @@ def test_rollout_bootstraps_time_limit_truncations_with_the_final_observation(bo
     assert [(e.task, e.length) for e in times.episodes] == [(0, 5)] * 4
 
 
+def test_threaded_env_stepping_gives_the_same_rollout(bodies):
+    """Envs stepped on 2 or 3 threads fill the buffer exactly as one thread does, episode ends and
+    resets included (3 envs per task: an uneven split), and report the episodes in the same order."""
+    import gymnasium as gym
+
+    from mtnerve.ppo import EnvStepper, RolloutBuffer, TaskEnvs, collect_rollout
+
+    cfg = tiny_config()
+    policy = build_model(cfg.model, bodies)
+
+    def rollout(threads):
+        tasks = []
+        for i, m in enumerate(bodies):  # short time limits: every env ends an episode and resets
+            make = lambda name=m.name: gym.make(f"mtnerve/Walker-{name}-v0", max_episode_steps=7, disable_env_checker=True)  # noqa: E731
+            tasks.append(TaskEnvs([make] * 3))
+            tasks[-1].reset(seed=10 * i)
+        buffer = RolloutBuffer(16, 3, [m.obs_dim for m in bodies], [m.act_dim for m in bodies])
+        torch.manual_seed(0)
+        stepper = EnvStepper(tasks, threads)
+        times = collect_rollout(policy, tasks, buffer, ObsNormalizer(), None, 16, stepper)
+        stepper.close()
+        return buffer, [(e.task, e.ret, e.length) for e in times.episodes]
+
+    one, episodes = rollout(1)
+    assert one.truncated.any() and len(episodes) > 0
+    for threads in (2, 3):
+        other, other_episodes = rollout(threads)
+        assert other_episodes == episodes
+        for name in ("rewards", "values", "logprobs", "terminated", "truncated", "final_values", "last_values"):
+            assert torch.equal(getattr(other, name), getattr(one, name)), name
+        for a, b in zip(other.obs + other.actions, one.obs + one.actions):
+            assert torch.equal(a, b)
+    with pytest.raises(ValueError, match="at least 1"):
+        EnvStepper([], 0)
+
+
 def test_lr_schedules():
     policy = torch.nn.Linear(2, 2)
     linear = PPOUpdater(policy, tiny_config("ppo.lr=1e-3").ppo)

@@ -6,7 +6,9 @@ the ratio is the figure to trust, not the absolute rate). The environment is the
 end; raw is ``frame_skip`` calls of ``mj_step`` per control step with the same actions.
 
 Also times gymnasium's ``Walker2d-v5`` the same way (the env on SB3's side of ``bench_training.py``),
-so the per-step cost of the two sides' simulators can be compared.
+so the per-step cost of the two sides' simulators can be compared, and the rollout's env stepping
+(:class:`mtnerve.ppo.rollout.EnvStepper`, 8 envs of every walker per control step as in the multi-task
+configs) on 1 and on 2 threads, interleaved.
 
 Last line: ``env_over_raw=<lowest ratio over the five walkers>``.
 """
@@ -44,6 +46,30 @@ def raw_rate(model: mujoco.MjModel, data: mujoco.MjData, actions: np.ndarray, fr
     return len(actions) / (time.perf_counter() - t0)
 
 
+def stepper_rates(threads: tuple[int, ...], steps: int, rounds: int, envs_per_walker: int = 8) -> dict[int, float]:
+    """Env steps/s of EnvStepper over every walker's ``envs_per_walker`` envs, per thread count (median)."""
+    from mtnerve.ppo.rollout import EnvStepper, TaskEnvs
+
+    tasks = [TaskEnvs([lambda w=w: gym.make(mtnerve.env_id(w), disable_env_checker=True)] * envs_per_walker) for w in mtnerve.WALKERS]
+    for i, task in enumerate(tasks):
+        task.reset(seed=10 * i)
+    rng = np.random.default_rng(0)
+    actions = [[rng.uniform(-1, 1, (t.n, t.morphology.act_dim)).astype(np.float32) for t in tasks] for _ in range(steps)]
+    steppers = {k: EnvStepper(tasks, k) for k in threads}
+    rates: dict[int, list[float]] = {k: [] for k in threads}
+    for _ in range(rounds):
+        for k, stepper in steppers.items():
+            t0 = time.perf_counter()
+            for a in actions:
+                stepper.step(a)
+            rates[k].append(steps * sum(t.n for t in tasks) / (time.perf_counter() - t0))
+    for stepper in steppers.values():
+        stepper.close()
+    for task in tasks:
+        task.close()
+    return {k: statistics.median(v) for k, v in rates.items()}
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--steps", type=int, default=3000, help="control steps per measurement")
@@ -77,6 +103,9 @@ def main() -> None:
     ref.close()
     per_step = "  ".join(f"{walker} {1e6 / e:.0f}" for walker, e, _, _ in rows)
     print(f"µs per control step: {per_step}  |  gymnasium Walker2d-v5 (SB3's side of bench_training) {1e6 / ref_rate:.0f}")
+    threaded = stepper_rates((1, 2), max(args.steps // 10, 50), args.rounds)
+    print(f"rollout env stepping, 8 envs x 5 walkers per control step (EnvStepper): 1 thread {threaded[1]:.0f} env steps/s, "
+          f"2 threads {threaded[2]:.0f} ({threaded[2] / threaded[1]:.2f}x)")  # fmt: skip
     print(f"env_over_raw={min(row[3] for row in rows):.2f}")
 
 

@@ -9,6 +9,9 @@ at the peak bf16 rate, all else free), and as the last line ``sps_ratio_vs_sb3=<
     python tools/bench_training.py [--config configs/nervenet_multitask.yaml] [--steps 20480] [--threads 1]
                                    [--repeats 3] [key=value ...]
 
+``--threads N`` gives both sides N torch threads, and ours N env-stepping threads (``train.env_threads``;
+SB3's DummyVecEnv steps its envs in one thread).
+
 The machine this was written on is shared and drifts by tens of percent within minutes, so the two
 sides run in ``--repeats`` pairs, alternating which goes first, and the ratio is the pairs' median.
 
@@ -130,7 +133,8 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--config", default="configs/nervenet_multitask.yaml")
     parser.add_argument("--steps", type=int, default=20480, help="env steps for each side (>= 20k)")
-    parser.add_argument("--threads", type=int, default=None, help="torch threads for both (default: the config's)")
+    parser.add_argument("--threads", type=int, default=None,
+                        help="torch threads for both, and env threads for ours (default: the config's)")  # fmt: skip
     parser.add_argument("--repeats", type=int, default=3,
                         help="pairs of runs, alternating which side goes first; the ratio is the median of the pairs'")  # fmt: skip
     parser.add_argument("overrides", nargs="*", help="dotted config overrides for our side, e.g. train.precision=bfloat16")
@@ -140,14 +144,14 @@ def main() -> int:
 
     overrides = [f"train.total_steps={args.steps}", "train.progress=false", "wandb.mode=disabled",
                  "train.checkpoint_every=1000000"]  # fmt: skip
-    if args.threads is not None:
-        overrides.append(f"train.torch_threads={args.threads}")
+    if args.threads is not None:  # the update's torch threads and the rollout's env-stepping threads
+        overrides += [f"train.torch_threads={args.threads}", f"train.env_threads={args.threads}"]
     overrides += args.overrides
     cfg = load_config(args.config, overrides)
     threads = cfg.train.torch_threads
     kernels_path = "fused C++" if kernels.extension() is not None else "PyTorch ops"
     print(f"machine: {os.cpu_count()} cpus, torch {torch.__version__}, {threads} torch thread(s) for both sides "
-          f"(ours: {cfg.train.rollout_threads} in the rollout), precision {cfg.train.precision}, "
+          f"(ours: {cfg.train.rollout_threads} in the rollout's forward, {cfg.train.env_threads} stepping envs), precision {cfg.train.precision}, "
           f"NerveNet step: {kernels_path} (MTNERVE_KERNELS={kernels.kernels_mode()})")  # fmt: skip
     print(f"config: {args.config}  model={cfg.model.kind}  bodies={cfg.env.walkers + cfg.env.xml_files}  "
           f"envs={cfg.env.num_envs}  batch={cfg.batch_steps}  epochs={cfg.ppo.epochs}  minibatch={cfg.ppo.minibatch_size}")  # fmt: skip

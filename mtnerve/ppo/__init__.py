@@ -4,9 +4,10 @@ from mtnerve.ppo.buffer import RolloutBuffer, TaskBatch
 from mtnerve.ppo.gae import compute_gae
 from mtnerve.ppo.normalizer import ObsNormalizer, RewardScaler, RunningMeanStd
 from mtnerve.ppo.ppo import NonFiniteError, PPOUpdater, explained_variance, ppo_loss
-from mtnerve.ppo.rollout import Episode, TaskEnvs, collect_rollout
+from mtnerve.ppo.rollout import EnvStepper, Episode, TaskEnvs, collect_rollout
 
 __all__ = [
+    "EnvStepper",
     "Episode",
     "NonFiniteError",
     "ObsNormalizer",

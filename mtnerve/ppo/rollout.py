@@ -58,22 +58,39 @@ class TaskEnvs:
         """actions ``(n, act_dim)`` → ``(next_obs (n, d), reward (n,), terminated (n,), truncated (n,),
         final_obs {env: obs}, finished episodes)``. ``next_obs`` holds the reset observation where an
         episode ended; its last observation is in ``final_obs``."""
-        actions = np.clip(actions, self.low, self.high)
+        actions = self.clip(actions)
+        return self.record(task, [self.step_env(j, actions[j]) for j in range(self.n)])
+
+    def clip(self, actions: np.ndarray) -> np.ndarray:
+        return np.clip(actions, self.low, self.high)
+
+    def step_env(self, j: int, action: np.ndarray) -> tuple:
+        """Step env ``j`` with an already clipped action, resetting it when its episode ends:
+        ``(obs after the step or the reset, reward, terminated, truncated, info, final obs or None)``.
+        Touches env ``j`` only, so different envs may step in different threads."""
+        env = self.envs[j]
+        obs, r, term, trunc, info = env.step(action)
+        final = None
+        if term or trunc:
+            final = obs
+            obs, _ = env.reset()
+        return obs, r, term, trunc, info, final
+
+    def record(self, task: int, results: Sequence[tuple]):
+        """The bookkeeping of :meth:`step` from every env's :meth:`step_env` result, in env order."""
         reward = np.zeros(self.n, dtype=np.float64)
         terminated = np.zeros(self.n, dtype=bool)
         truncated = np.zeros(self.n, dtype=bool)
         final_obs: dict[int, np.ndarray] = {}
         finished: list[Episode] = []
-        for j, env in enumerate(self.envs):
-            obs, r, term, trunc, info = env.step(actions[j])
+        for j, (obs, r, term, trunc, info, final) in enumerate(results):
             reward[j], terminated[j], truncated[j] = r, term, trunc
             self.ep_return[j] += r
             self.ep_length[j] += 1
-            if term or trunc:
-                final_obs[j] = obs
+            if final is not None:
+                final_obs[j] = final
                 finished.append(Episode(task, float(self.ep_return[j]), int(self.ep_length[j]), float(info.get("distance", 0.0))))
                 self.ep_return[j], self.ep_length[j] = 0.0, 0
-                obs, _ = env.reset()
             self.obs[j] = obs
         return self.obs, reward, terminated, truncated, final_obs, finished
 
@@ -125,6 +142,49 @@ def _elapsed_steps(env: gym.Env) -> int | None:
     return None if limit is None else int(limit._elapsed_steps)
 
 
+class EnvStepper:
+    """Steps every env of every task once per control step, on ``threads`` Python threads.
+
+    MuJoCo's ``mj_step`` releases the GIL, so envs stepped in two threads overlap their physics:
+    Walker-Wolf envs each stepped 3000 times in their own thread ran 1.8× faster on 2 threads; with
+    the hand-off at every control step of a rollout, 40 envs step about 1.25× faster
+    (``tools/bench_envs.py``, its EnvStepper line). Thread ``k`` takes envs
+    ``k, k + threads, …`` of every task (thread 0 is the caller's); the results are recorded in env
+    order, so the rollout is the same on any number of threads (``tests/test_ppo.py``)."""
+
+    def __init__(self, tasks: Sequence[TaskEnvs], threads: int = 1) -> None:
+        if threads < 1:
+            raise ValueError(f"env threads must be at least 1, got {threads}")
+        self.tasks = list(tasks)
+        self.threads = threads
+        self._pool = None
+        if threads > 1:
+            from concurrent.futures import ThreadPoolExecutor
+
+            self._pool = ThreadPoolExecutor(threads - 1, thread_name_prefix="mtnerve-env")
+
+    def step(self, actions: Sequence[np.ndarray]) -> list[tuple]:
+        """``actions[i]`` ``(n_i, act_dim_i)`` → one :meth:`TaskEnvs.step` result per task."""
+        if self._pool is None:
+            return [task.step(a, i) for i, (task, a) in enumerate(zip(self.tasks, actions))]
+        clipped = [task.clip(a) for task, a in zip(self.tasks, actions)]
+
+        def work(k: int) -> list[tuple]:
+            return [task.step_env(j, clipped[i][j]) for i, task in enumerate(self.tasks) for j in range(k, task.n, self.threads)]
+
+        futures = [self._pool.submit(work, k) for k in range(1, self.threads)]
+        parts = [iter(work(0))] + [iter(f.result()) for f in futures]
+        out = []
+        for i, task in enumerate(self.tasks):  # back into env order: thread j % threads stepped env j
+            out.append(task.record(i, [next(parts[j % self.threads]) for j in range(task.n)]))
+        return out
+
+    def close(self) -> None:
+        if self._pool is not None:
+            self._pool.shutdown()
+            self._pool = None
+
+
 @dataclass
 class RolloutTimes:
     env_s: float = 0.0
@@ -150,9 +210,12 @@ def collect_rollout(
     obs_norm: ObsNormalizer | None,
     reward_scaler: RewardScaler | None,
     num_steps: int,
+    stepper: EnvStepper | None = None,
 ) -> RolloutTimes:
-    """Fill the first ``num_steps`` rows of ``buffer`` from the environments' current state."""
+    """Fill the first ``num_steps`` rows of ``buffer`` from the environments' current state, stepping
+    the envs with ``stepper`` (by default one thread)."""
     times = RolloutTimes()
+    stepper = stepper if stepper is not None else EnvStepper(tasks)
     morphs = [t.morphology for t in tasks]
     n = buffer.n
     bodies = list(range(len(tasks)))
@@ -180,8 +243,8 @@ def collect_rollout(
 
             rewards = np.zeros(len(tasks) * n)
             boot_s = 0.0
-            for i, task in enumerate(tasks):
-                _, r, term, trunc, final_obs, finished = task.step(actions[i].numpy(), i)
+            stepped = stepper.step([a.numpy() for a in actions])
+            for i, (_, r, term, trunc, final_obs, finished) in enumerate(stepped):
                 cols = slice(i * n, (i + 1) * n)
                 rewards[cols] = r
                 buffer.terminated[t, cols] = torch.from_numpy(term)
