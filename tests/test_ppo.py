@@ -153,7 +153,7 @@ def test_threaded_env_stepping_gives_the_same_rollout(bodies):
     def rollout(threads):
         tasks = []
         for i, m in enumerate(bodies):  # short time limits: every env ends an episode and resets
-            make = lambda name=m.name: gym.make(f"mtnerve/Walker-{name}-v0", max_episode_steps=7, disable_env_checker=True)  # noqa: E731
+            make = lambda name=m.name: gym.make(f"mtnerve/Walker-{name}-v0", max_episode_steps=7, disable_env_checker=True)
             tasks.append(TaskEnvs([make] * 3))
             tasks[-1].reset(seed=10 * i)
         buffer = RolloutBuffer(16, 3, [m.obs_dim for m in bodies], [m.act_dim for m in bodies])

@@ -80,44 +80,45 @@ def make_minibatch(batches: list[TaskBatch], idx: Tensor, offsets: Tensor) -> Mi
 
 
 def ppo_loss(policy: Policy, mb: Minibatch, cfg: PPOConfig) -> tuple[Tensor, dict[str, Tensor]]:
-    """The total loss of one minibatch and its parts (detached), per the module docstring."""
+    """The total loss of one minibatch and its parts (detached), per the module docstring.
+
+    Only the log densities are computed group by group (the bodies have different action sizes);
+    everything after runs once on the minibatch's concatenated samples, each part a weighted sum
+    with per-sample weights ``1 / (groups · k_g)`` (``task_weighting="task"``) or ``1 / B``
+    (``"sample"``), so the loss costs a fixed number of ops whatever the number of bodies."""
     out = policy(mb.obs, mb.tasks, with_value=True)
+    sizes = [a.numel() for a in mb.advantages]
     adv = torch.cat(mb.advantages)
     if cfg.norm_adv and adv.numel() > 1:
         adv = (adv - adv.mean()) / (adv.std() + 1e-8)
-    adv_groups = adv.split([a.numel() for a in mb.advantages])
-
-    pg, vl, ent, kls, clipfracs = [], [], [], [], []
-    for g in range(len(mb.tasks)):
-        newlogp = gaussian_log_prob(out.mean[g], out.log_std[g], mb.actions[g])
-        logratio = newlogp - mb.logprobs[g]
-        ratio = logratio.exp()
-        a = adv_groups[g]
-        pg.append(torch.max(-a * ratio, -a * ratio.clamp(1 - cfg.clip_coef, 1 + cfg.clip_coef)))
-        v = out.value[g]
-        if cfg.clip_value_loss:
-            v_clipped = mb.values[g] + (v - mb.values[g]).clamp(-cfg.clip_coef, cfg.clip_coef)
-            vl.append(0.5 * torch.max((v - mb.returns[g]).pow(2), (v_clipped - mb.returns[g]).pow(2)))
-        else:
-            vl.append(0.5 * (v - mb.returns[g]).pow(2))
-        ent.append(gaussian_entropy(out.log_std[g]).expand_as(newlogp))
-        with torch.no_grad():
-            kls.append((ratio - 1) - logratio)
-            clipfracs.append(((ratio - 1).abs() > cfg.clip_coef).float())
-
+    newlogp = torch.cat([gaussian_log_prob(m, s, a) for m, s, a in zip(out.mean, out.log_std, mb.actions)])
     if cfg.task_weighting == "task":
-        reduce = lambda parts: torch.stack([p.mean() for p in parts]).mean()  # noqa: E731
+        group_w = torch.tensor([1.0 / (len(sizes) * k) for k in sizes])
     else:
-        reduce = lambda parts: torch.cat(parts).mean()  # noqa: E731
-    pg_loss, v_loss, entropy = reduce(pg), reduce(vl), reduce(ent)
+        group_w = torch.full((len(sizes),), 1.0 / sum(sizes))
+    w = group_w.repeat_interleave(torch.tensor(sizes))  # (B,): the per-sample weight of every mean
+
+    logratio = newlogp - torch.cat(mb.logprobs)
+    ratio = logratio.exp()
+    pg_loss = torch.dot(w, torch.max(-adv * ratio, -adv * ratio.clamp(1 - cfg.clip_coef, 1 + cfg.clip_coef)))
+    v, returns = torch.cat(out.value), torch.cat(mb.returns)
+    if cfg.clip_value_loss:
+        old = torch.cat(mb.values)
+        v_clipped = old + (v - old).clamp(-cfg.clip_coef, cfg.clip_coef)
+        v_loss = torch.dot(w, 0.5 * torch.max((v - returns).pow(2), (v_clipped - returns).pow(2)))
+    else:
+        v_loss = torch.dot(w, 0.5 * (v - returns).pow(2))
+    # Entropy is state-independent: one value per group, weighted by the group's total weight.
+    entropy = torch.dot(group_w * torch.tensor(sizes, dtype=group_w.dtype), torch.stack([gaussian_entropy(s) for s in out.log_std]))
     loss = pg_loss + cfg.vf_coef * v_loss - cfg.ent_coef * entropy
-    parts = {
-        "policy_loss": pg_loss.detach(),
-        "value_loss": v_loss.detach(),
-        "entropy": entropy.detach(),
-        "approx_kl": torch.cat(kls).mean(),
-        "clipfrac": torch.cat(clipfracs).mean(),
-    }
+    with torch.no_grad():
+        parts = {
+            "policy_loss": pg_loss.detach(),
+            "value_loss": v_loss.detach(),
+            "entropy": entropy.detach(),
+            "approx_kl": ((ratio - 1) - logratio).mean(),
+            "clipfrac": ((ratio - 1).abs() > cfg.clip_coef).float().mean(),
+        }
     return loss, parts
 
 
