@@ -22,5 +22,6 @@ train:
   total_steps: 150000
   seed: 0
   torch_threads: 1
+  env_threads: 2  # the envs step on both cores (MuJoCo releases the GIL); the rollout is the same on any count
   precision: float32  # bfloat16: the update's matmuls with bf16 inputs inside oneDNN (faster on AMX CPUs; mtnerve/precision.py)
   checkpoint_every: 5
