@@ -15,8 +15,9 @@ The matmuls stay with PyTorch (oneDNN). Under ``train.precision=bfloat16`` (floa
 "medium", on a CPU with bf16 units; :func:`table_dtype`) the C++ path goes further than rounding the
 matmuls' inputs: the step's tables (the projections, ``gi``, the saved gates, the aggregated messages
 and all their gradients) are stored in bfloat16, so the matmuls read and write bf16 (on AMX units) and
-the memory-bound kernels move half the bytes; the kernels compute in float32, and the node states,
-biases and every parameter gradient stay float32. ``tools/bench_update.py`` measures both paths.
+the kernels move half the bytes. The kernels compute in float32; node states, biases, bias gradients
+and the parameters stay float32, and each step's weight-gradient products come out of their bf16
+matmuls rounded to bf16 before they are summed in float32. ``tools/bench_update.py`` measures both.
 
 The kernels are compiled on first use with ``torch.utils.cpp_extension`` (g++ and ninja, about
 30 s once; cached in ``~/.cache/torch_extensions``), with ``-march=native`` and a build name keyed to
@@ -136,7 +137,6 @@ def _bf16_units() -> bool:
         except (AttributeError, RuntimeError):
             _BF16 = False
     return _BF16
-
 
 
 def table_dtype() -> torch.dtype:
