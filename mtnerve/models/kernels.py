@@ -233,23 +233,10 @@ Weights = dict[str, dict[str, Tensor]]
 
 def add_projections(weights: Weights) -> Weights:
     """Add each type's stacked projection weight ``w_proj = [W_msg; W_hh]`` (the parts it has), which
-    the C++ path multiplies in one matmul. Built once per forward: every propagation step shares it.
-
-    With bf16 tables (:func:`table_dtype`) also the matmuls' bf16 operands, outside autograd:
-    ``lp_proj`` / ``lp_ih`` (``w_proj`` and ``W_ih`` as they are, for the backward) and ``lp_proj_t`` /
-    ``lp_ih_t`` (transposed, contiguous, for the forward). One cast per forward instead of one per
-    step, and a weight that stays put across the steps, which oneDNN reuses: a ``(2304, 64)`` by
-    ``(64, 384)`` product took 167 µs against 281 µs with a fresh cast and transposed view."""
-    low = table_dtype() != torch.float32 and _ext is not None
+    the C++ path multiplies in one matmul. Built once per forward: every propagation step shares it."""
     for w in weights.values():
         parts = [w[k] for k in ("w_msg", "w_hh") if k in w]
         w["w_proj"] = parts[0] if len(parts) == 1 else torch.cat(parts)
-        if low:
-            with torch.no_grad():
-                for name, key in (("w_proj", "lp_proj"), ("w_ih", "lp_ih")):
-                    if name in w:
-                        w[key] = w[name].detach().to(torch.bfloat16)
-                        w[key + "_t"] = w[key].t().contiguous()
     return weights
 
 
@@ -266,11 +253,7 @@ def propagation_step(spec: StepSpec, h: dict[str, Tensor], weights: Weights, d: 
     per_source = [weights[t]["b_msg"] for t in spec.sources]
     per_dst = [weights[u][k] for u in spec.dst_types for k in ("w_ih", "b_ih", "b_hh")]
     if _fast(*tensors, *stacked, *per_source, *per_dst):
-        low = []  # the bf16 operands of add_projections, when the tables are bf16 and they were made
-        if table_dtype() != torch.float32 and all("lp_proj" in weights[t] for t in spec.in_types):
-            low = [weights[t][k] for k in ("lp_proj_t", "lp_proj") for t in spec.in_types]
-            low += [weights[u][k] for k in ("lp_ih_t", "lp_ih") for u in spec.dst_types]
-        out = _Step.apply(spec, d, bool(low), *tensors, *stacked, *per_source, *per_dst, *low)
+        out = _Step.apply(spec, d, *tensors, *stacked, *per_source, *per_dst)
         return dict(zip(spec.dst_types, out))
     return _step_reference(spec, h, weights, d)
 
@@ -292,34 +275,26 @@ def _step_reference(spec: StepSpec, h: dict[str, Tensor], weights: Weights, d: i
 class _Step(torch.autograd.Function):
     """:func:`propagation_step` on the C++ path. Inputs: the states of ``in_types``, each type's stacked
     projection weight ``[W_msg; W_hh]`` (the parts it has), the sources' message biases, and per
-    destination type ``W_ih, b_ih, b_hh``; with ``low``, then the bf16 copies of :func:`add_projections`
-    (``lp_proj_t``, ``lp_proj`` per input type, ``lp_ih_t``, ``lp_ih`` per destination type), which
-    get no gradient: theirs goes to the float32 weights before them."""
+    destination type ``W_ih, b_ih, b_hh``."""
 
     @staticmethod
     @torch.amp.custom_fwd(device_type="cpu", cast_inputs=torch.float32)  # float32 inside an outer autocast
-    def forward(ctx, spec: StepSpec, d: int, low: bool, *tensors: Tensor):
-        n_in, n_src, n_dst = len(spec.in_types), len(spec.sources), len(spec.dst_types)
+    def forward(ctx, spec: StepSpec, d: int, *tensors: Tensor):
+        n_in, n_src = len(spec.in_types), len(spec.sources)
         h = [x.contiguous() for x in tensors[:n_in]]
         stacked = [x.contiguous() for x in tensors[n_in : 2 * n_in]]
         b_msg = [x.contiguous() for x in tensors[2 * n_in : 2 * n_in + n_src]]
-        end = 2 * n_in + n_src + 3 * n_dst
-        per_dst = [x.contiguous() for x in tensors[2 * n_in + n_src : end]]
+        per_dst = [x.contiguous() for x in tensors[2 * n_in + n_src :]]
         w_ih = per_dst[0::3]
         dtype = table_dtype()
-        if low:  # bf16 operands made once per forward by add_projections: W^T for here, W for the backward
-            lp = tensors[end:]
-            stacked_t, stacked = lp[:n_in], lp[n_in : 2 * n_in]
-            w_ih_t, w_ih = lp[2 * n_in : 2 * n_in + n_dst], lp[2 * n_in + n_dst :]
-        elif dtype != torch.float32:  # the matmuls' operands in the tables' dtype (outputs follow)
+        if dtype != torch.float32:  # the matmuls' operands in the tables' dtype (outputs follow)
+            hx = [x.to(dtype) for x in h]
             stacked = [w.to(dtype) for w in stacked]
             w_ih = [w.to(dtype) for w in w_ih]
-            stacked_t, w_ih_t = [w.t() for w in stacked], [w.t() for w in w_ih]
         else:
-            stacked_t, w_ih_t = [w.t() for w in stacked], [w.t() for w in w_ih]
-        hx = h if dtype == torch.float32 else [x.to(dtype) for x in h]
+            hx = h
         idx = {t: i for i, t in enumerate(spec.in_types)}
-        G = [torch.mm(x, w) for x, w in zip(hx, stacked_t)]  # (N_t, K_t): [messages | gh]
+        G = [torch.mm(x, w.t()) for x, w in zip(hx, stacked)]  # (N_t, K_t): [messages | gh]
         agg = spec.aggregation
         m_all = _ext.tanh_aggregate_forward(
             [G[idx[t]] for t in spec.sources], [spec.slots[t] for t in spec.sources], b_msg, *agg.by_dst, d
@@ -328,12 +303,12 @@ class _Step(torch.autograd.Function):
         outs, saved_gates = [], []
         for j, u in enumerate(spec.dst_types):
             _, b_ih, b_hh = per_dst[3 * j : 3 * j + 3]
-            gi = torch.mm(m[j], w_ih_t[j])
+            gi = torch.mm(m[j], w_ih[j].t())
             out, rz, n = _ext.gru_gates_forward(gi, G[idx[u]], spec.slots[u] * d, h[idx[u]], b_ih, b_hh)
             outs.append(out)
             saved_gates += [rz, n]
         ctx.save_for_backward(*h, *hx, *stacked, *b_msg, *w_ih, *per_dst, *G, m_all, *saved_gates)
-        ctx.spec, ctx.d, ctx.low = spec, d, low
+        ctx.spec, ctx.d = spec, d
         return tuple(outs)
 
     @staticmethod
@@ -387,5 +362,4 @@ class _Step(torch.autograd.Function):
             else:
                 d_h.append(direct[t].add_(dG[i].mm(stacked[i])))
             d_stacked.append(dG[i].t().mm(hx[i]).float())
-        n_low = 2 * (n_in + n_dst) if ctx.low else 0
-        return (None, None, None, *d_h, *d_stacked, *d_bmsg, *d_dst, *([None] * n_low))
+        return (None, None, *d_h, *d_stacked, *d_bmsg, *d_dst)
