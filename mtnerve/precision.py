@@ -19,6 +19,24 @@ from contextlib import contextmanager
 import torch
 
 PRECISIONS = {"float32": "highest", "bfloat16": "medium"}
+_BF16_UNITS: bool | None = None
+
+
+def bf16_units() -> bool:
+    """Whether oneDNN runs bfloat16 matmuls natively on this CPU (AMX / AVX512-BF16); checked once."""
+    global _BF16_UNITS
+    if _BF16_UNITS is None:
+        try:
+            _BF16_UNITS = bool(torch.backends.mkldnn.is_available() and torch.ops.mkldnn._is_mkldnn_bf16_supported())
+        except (AttributeError, RuntimeError):
+            _BF16_UNITS = False
+    return _BF16_UNITS
+
+
+def bf16_active() -> bool:
+    """Whether float32 matmuls run in bfloat16 right now: inside ``matmul_precision("bfloat16")`` (or any
+    setting of float32 matmul precision "medium") on a CPU with bf16 units."""
+    return torch.get_float32_matmul_precision() == PRECISIONS["bfloat16"] and bf16_units()
 
 
 @contextmanager

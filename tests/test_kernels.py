@@ -9,7 +9,7 @@ import torch
 from mtnerve.models import build_model, kernels
 from mtnerve.models.config import ModelConfig
 from mtnerve.morphology import Morphology
-from mtnerve.precision import matmul_precision
+from mtnerve.precision import bf16_units, matmul_precision
 from mtnerve.walkers import WALKER_SPECS
 
 pytestmark = pytest.mark.skipif(shutil.which("g++") is None, reason="no C++ compiler to build the kernels")
@@ -104,7 +104,7 @@ def test_propagation_step_matches_pytorch(cpp, case, seed):
         _close(a, b)
 
 
-needs_bf16 = pytest.mark.skipif(not kernels._bf16_units(), reason="no bfloat16 units on this CPU")
+needs_bf16 = pytest.mark.skipif(not bf16_units(), reason="no bfloat16 units on this CPU")
 
 
 @needs_bf16

@@ -15,6 +15,7 @@ import torch
 
 from mtnerve.models import ModelConfig, build_model, gaussian_entropy, gaussian_log_prob
 from mtnerve.morphology import Morphology
+from mtnerve.precision import bf16_units
 from mtnerve.walkers import WALKER_SPECS
 
 ASSETS = Path(gymnasium.__file__).parent / "envs/mujoco/assets"
@@ -304,7 +305,7 @@ def test_forward_on_a_pyg_batch_equals_the_cached_forward(name, train_bodies):
 BF16_TOL = 3e-2  # bfloat16 keeps 8 mantissa bits (relative rounding 2⁻⁹ ≈ 0.2% per matmul input), over 4 steps
 
 
-BF16_SUPPORTED = torch.backends.mkldnn.is_available() and torch.ops.mkldnn._is_mkldnn_bf16_supported()
+BF16_SUPPORTED = bf16_units()
 
 
 @pytest.mark.parametrize("name", ["nervenet", "treenet", "value_gnn", "mlp_sharing"])

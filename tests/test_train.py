@@ -16,6 +16,7 @@ from mtnerve import cli
 from mtnerve.checkpoint import latest_checkpoint, list_checkpoints, load_checkpoint
 from mtnerve.config import load_config, save_config
 from mtnerve.ppo.ppo import NonFiniteError, PPOUpdater
+from mtnerve.precision import bf16_units
 from mtnerve.train import TrainingError, resume_config, train
 from helpers import tiny_config
 
@@ -207,5 +208,5 @@ def test_bfloat16_precision_changes_only_the_update_and_leaves_the_process_setti
     # The rollout is exact in both, so the same episodes finish; the update's losses differ by rounding.
     assert low["episodes"] == exact["episodes"] and low["return/Hopper"] == exact["return/Hopper"]
     assert low["value_loss"] == pytest.approx(exact["value_loss"], rel=0.05)
-    if torch.backends.mkldnn.is_available() and torch.ops.mkldnn._is_mkldnn_bf16_supported():
+    if bf16_units():
         assert low["value_loss"] != exact["value_loss"]

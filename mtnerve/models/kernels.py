@@ -48,12 +48,13 @@ import torch
 from torch import Tensor
 from torch.autograd.function import once_differentiable
 
+from mtnerve.precision import bf16_active
+
 MODES = ("auto", "cpp", "torch")
 _SOURCE = Path(__file__).with_name("kernels.cpp")
 _mode = os.environ.get("MTNERVE_KERNELS", "auto")
 _ext = None
 _build_error: str | None = None
-_BF16: bool | None = None  # whether oneDNN has bf16 units here (checked once)
 
 
 class KernelBuildError(RuntimeError):
@@ -129,23 +130,11 @@ def _fast(*tensors: Tensor) -> bool:
     return all(t.device.type == "cpu" and t.dtype == torch.float32 for t in tensors) and extension() is not None
 
 
-def _bf16_units() -> bool:
-    global _BF16
-    if _BF16 is None:
-        try:
-            _BF16 = bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
-        except (AttributeError, RuntimeError):
-            _BF16 = False
-    return _BF16
-
-
 def table_dtype() -> torch.dtype:
     """The dtype of the C++ path's tables: bfloat16 while float32 matmuls run at bf16 precision
-    (``torch.get_float32_matmul_precision() == "medium"``, i.e. ``train.precision=bfloat16`` in the PPO
-    update) on a CPU with bf16 units, else float32. See the module docstring."""
-    if torch.get_float32_matmul_precision() == "medium" and _bf16_units():
-        return torch.bfloat16
-    return torch.float32
+    (:func:`mtnerve.precision.bf16_active`: ``train.precision=bfloat16`` in the PPO update) on a CPU
+    with bf16 units, else float32. See the module docstring."""
+    return torch.bfloat16 if bf16_active() else torch.float32
 
 
 # ---------------------------------------------------------------------- the PyTorch path
