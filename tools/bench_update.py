@@ -11,7 +11,9 @@ On one fixed batch of random observations (2048 samples per body, the config's m
 - the Adam step with PyTorch's fused kernel and with the per-parameter loop;
 - one epoch at 1 and at 2 torch threads;
 - the update's cost per sample at minibatches of 32, 64 and 128 samples per body;
-- the shares of one epoch's CPU time in matmuls, in the fused step's kernels and in everything else.
+- the PPO loss alone (forward and backward from a fixed policy output) per minibatch;
+- the shares of one epoch's CPU time in matmuls, in the fused step's kernels and in everything else,
+  in float32 and in bfloat16.
 
 Prints the median of ``--reps`` interleaved timings each, ``bf16_update_speedup=<f32/bf16>`` (fused
 path) and, last, ``fused_update_speedup=<pytorch/fused>`` (float32).
@@ -28,9 +30,9 @@ import torch
 
 from mtnerve.config import load_config
 from mtnerve.models import build_model, kernels
-from mtnerve.models.base import gaussian_log_prob
+from mtnerve.models.base import PolicyOutput, gaussian_log_prob
 from mtnerve.ppo.buffer import TaskBatch
-from mtnerve.ppo.ppo import PPOUpdater
+from mtnerve.ppo.ppo import PPOUpdater, make_minibatch, minibatch_indices, ppo_loss
 from mtnerve.ppo.rollout import sample_actions, task_morphologies
 from mtnerve.precision import matmul_precision
 
@@ -53,6 +55,22 @@ def seconds(fn, repeat: int = 1) -> float:
     for _ in range(repeat):
         fn()
     return (time.perf_counter() - t) / repeat
+
+
+def loss_only(policy, batches: list[TaskBatch], cfg) -> callable:
+    """``ppo_loss`` and its backward on one minibatch, from a fixed policy output (the network not run)."""
+    sizes = [b.obs.shape[0] for b in batches]
+    offsets = torch.tensor([0, *torch.tensor(sizes).cumsum(0).tolist()])
+    mb = make_minibatch(batches, minibatch_indices(sizes, cfg.minibatch_size)[0], offsets)
+    with torch.no_grad():
+        out = policy(mb.obs, mb.tasks, with_value=True)
+    leaves = [[x.clone().requires_grad_() for x in part] for part in (out.mean, out.log_std, out.value)]
+
+    def fixed(*_args, **_kwargs) -> PolicyOutput:  # a fresh graph on the leaves at every call
+        mean, log_std, value = ([x * 1 for x in part] for part in leaves)
+        return PolicyOutput(mean=mean, log_std=log_std, value=value)
+
+    return lambda: ppo_loss(fixed, mb, cfg)[0].backward()
 
 
 def time_shares(fn) -> str:
@@ -94,6 +112,7 @@ def main(argv: list[str] | None = None) -> int:
         p.grad = torch.zeros_like(p)
     adams = {"fused": torch.optim.Adam(params, lr=0.0, fused=True), "loop": torch.optim.Adam(params, lr=0.0, foreach=False)}
 
+    loss = loss_only(policy, batches, cfg.ppo)
     times: dict[str, list[float]] = {}
     seconds(lambda: updater.update(batches))  # warm-up
     fused = kernels.extension() is not None
@@ -119,11 +138,15 @@ def main(argv: list[str] | None = None) -> int:
             per = seconds(lambda: updater.update(batches)) / (2048 * len(bodies))
             times.setdefault(f"update per sample, minibatch {k} per body (us)", []).append(1e6 * per)
         updater.cfg.minibatch_size = cfg.ppo.minibatch_size
+        times.setdefault("PPO loss forward + backward, one minibatch (ms)", []).append(1e3 * seconds(loss, 100))
 
     med = {k: statistics.median(v) for k, v in times.items()}
     for k, v in med.items():
         print(f"{k:48s} {v:8.3f}")
-    print(f"one update epoch on the {names[paths[0]]} path, float32, by op: " + time_shares(lambda: updater.update(batches)))
+    for precision in ("float32", "bfloat16"):
+        with matmul_precision(precision):
+            shares = time_shares(lambda: updater.update(batches))
+        print(f"one update epoch on the {names[paths[0]]} path, {precision}, by op: " + shares)
     best = names[paths[0]]
     print(f"bf16_update_speedup={med[f'update epoch, {best}, float32 (s)'] / med[f'update epoch, {best}, bfloat16 (s)']:.2f}")
     if not fused:
