@@ -105,8 +105,9 @@ class TrainConfig:
         per env) and gain nothing from more threads, while idle OpenMP workers spin against the
         single-threaded MuJoCo stepping: with 2 update threads on the 2-core dev machine, a 1-thread
         rollout made training 8% faster (``tools/bench_training.py --threads 2``).
-    env_threads: Python threads stepping the environments (MuJoCo releases the GIL while it
-        integrates, so their physics overlaps; see :class:`mtnerve.ppo.rollout.EnvStepper`). The
+    env_threads: threads stepping the environments: each body's envs are one MuJoCo ``Batch``
+        stepped on this many threads (:class:`mtnerve.envs.batched.WalkerBatch`; envs that cannot
+        batch step on this many Python threads, :class:`mtnerve.ppo.rollout.EnvStepper`). The
         rollout is the same for any value. Worth setting to the number of cores the run may use.
     progress: show a tqdm progress bar.
     precision: "float32", or "bfloat16" to run the default graph network's propagation (NerveNet,

@@ -154,7 +154,7 @@ def train(
     # --- bodies, policy, optimiser, normalisers
     names = task_names(cfg.env)
     n, T = cfg.env.envs_per_walker, cfg.ppo.steps_per_env
-    tasks = [TaskEnvs([make_env_fn(cfg.env, i, cfg.model.body_nodes)] * n) for i in range(len(names))]
+    tasks = [TaskEnvs([make_env_fn(cfg.env, i, cfg.model.body_nodes)] * n, threads=cfg.train.env_threads) for i in range(len(names))]
     morphs = [t.morphology for t in tasks]
     policy = build_model(cfg.model, morphs)
     updater = PPOUpdater(policy, cfg.ppo)

@@ -54,29 +54,43 @@ class WalkerSpec:
         return f"mtnerve/Walker-{self.name}-v0"
 
 
-def unhealthy_check(
+def unhealthy_rows(
     rule: TerminationRule, model: mujoco.MjModel, root_body: int, pitch_qpos: int | None
-) -> Callable[[mujoco.MjData], bool]:
-    """A fast test of ``rule`` for one model: site ids and bounds are looked up once here, because the
-    test runs every control step. Site heights come from ``data.site_xpos``, which ``mj_step`` leaves
-    one substep behind; that is fine for a termination test."""
+) -> Callable[[np.ndarray, np.ndarray, np.ndarray, np.ndarray], np.ndarray]:
+    """``rule`` for one model as a test of many states at once: ``(qpos (n, nq), qvel (n, nv),
+    xpos (n, nbody, 3), site_xpos (n, nsite, 3)) → unhealthy (n,)``. Site ids and bounds are looked
+    up once here, because the test runs every control step. Heights come from ``xpos`` and
+    ``site_xpos``, which ``mj_step`` leaves one substep behind; that is fine for a termination test."""
     sites = np.array([model.site(name).id for name in rule.min_site_z], dtype=np.int64)
     site_low = np.array(list(rule.min_site_z.values()), dtype=np.float64)
     z_low, z_high = rule.torso_z_range if rule.torso_z_range is not None else (-np.inf, np.inf)
     max_pitch = rule.max_abs_pitch if (rule.max_abs_pitch is not None and pitch_qpos is not None) else None
     max_state = rule.max_abs_state
 
+    def unhealthy(qpos: np.ndarray, qvel: np.ndarray, xpos: np.ndarray, site_xpos: np.ndarray) -> np.ndarray:
+        bad = ~(np.isfinite(qpos).all(axis=1) & np.isfinite(qvel).all(axis=1))
+        if max_state is not None:
+            bad |= np.abs(qpos[:, 2:]).max(axis=1, initial=0.0) >= max_state
+            bad |= np.abs(qvel).max(axis=1, initial=0.0) >= max_state
+        z = xpos[:, root_body, 2]
+        bad |= ~((z_low < z) & (z < z_high))
+        if max_pitch is not None:
+            bad |= np.abs(qpos[:, pitch_qpos]) >= max_pitch
+        if len(sites):
+            bad |= (site_xpos[:, sites, 2] <= site_low).any(axis=1)
+        return bad
+
+    return unhealthy
+
+
+def unhealthy_check(
+    rule: TerminationRule, model: mujoco.MjModel, root_body: int, pitch_qpos: int | None
+) -> Callable[[mujoco.MjData], bool]:
+    """:func:`unhealthy_rows` for one ``MjData``: ``data → unhealthy``."""
+    rows = unhealthy_rows(rule, model, root_body, pitch_qpos)
+
     def unhealthy(data: mujoco.MjData) -> bool:
-        qpos, qvel = data.qpos, data.qvel
-        if not (np.isfinite(qpos).all() and np.isfinite(qvel).all()):
-            return True
-        if max_state is not None and (np.abs(qpos[2:]).max(initial=0.0) >= max_state or np.abs(qvel).max() >= max_state):
-            return True
-        if not (z_low < data.xpos[root_body, 2] < z_high):
-            return True
-        if max_pitch is not None and abs(qpos[pitch_qpos]) >= max_pitch:
-            return True
-        return bool(len(sites) and np.any(data.site_xpos[sites, 2] <= site_low))
+        return bool(rows(data.qpos[None], data.qvel[None], data.xpos[None], data.site_xpos[None])[0])
 
     return unhealthy
 

@@ -181,3 +181,113 @@ def test_a_saved_state_of_another_body_is_refused():
     hopper.reset(seed=0), wolf.reset(seed=0)
     with pytest.raises(ValueError, match="physics state"):
         wolf.set_state(hopper.get_state())
+
+
+# ---------------------------------------------------------------------- many envs of one body as one MuJoCo Batch
+def _task_envs(walker, batched, threads=1, n=3, limit=23, **kwargs):
+    from mtnerve.ppo.rollout import TaskEnvs
+
+    make = lambda: gym.make(mtnerve.env_id(walker), max_episode_steps=limit, disable_env_checker=True, **kwargs)
+    return TaskEnvs([make] * n, threads=threads, batched=batched)
+
+
+def _same_step(a, b):
+    for k in range(4):  # obs, reward, terminated, truncated
+        assert np.array_equal(a[k], b[k])
+    assert a[4].keys() == b[4].keys() and all(np.array_equal(a[4][j], b[4][j]) for j in a[4])
+    assert a[5] == b[5]  # the finished episodes: task, return, length, distance
+
+
+@pytest.mark.parametrize("walker", WALKERS)
+def test_a_batch_of_envs_steps_exactly_as_the_envs_one_by_one(walker):
+    """One WalkerBatch on 2 MuJoCo threads against the same envs stepped one at a time: the same
+    observations, rewards, terminations, time-limit truncations, resets, episodes and saved states,
+    bit for bit, over episodes that end both ways."""
+    one, batch = _task_envs(walker, False), _task_envs(walker, True, threads=2)
+    assert one.batch is None and batch.batch is not None
+    assert np.array_equal(one.reset(5), batch.reset(5))
+    rng = np.random.default_rng(1)
+    ends = np.zeros(2, dtype=int)
+    for _ in range(120):
+        actions = rng.uniform(-1.5, 1.5, (3, one.morphology.act_dim)).astype(np.float32)  # some outside the box
+        a, b = one.step(actions, 0), batch.step(actions, 0)
+        _same_step(a, b)
+        ends += [a[2].sum(), a[3].sum()]
+    assert ends[1] > 0  # truncations (and terminations for the bodies that fall: checked over all bodies below)
+    for x, y in zip(one.state_dict()["envs"], batch.state_dict()["envs"]):
+        assert torch_equal(x["physics"], y["physics"]) and x["rng"] == y["rng"]
+        assert (x["x_start"], x["elapsed"]) == (y["x_start"], y["elapsed"])
+
+
+def test_batched_envs_terminate_as_the_envs_do():
+    """Random actions topple HalfHumanoid and Hopper within 120 steps: the batch's vectorized
+    termination test fires at the same steps as each env's own."""
+    for walker in ("HalfHumanoid", "Hopper"):
+        one, batch = _task_envs(walker, False, limit=None), _task_envs(walker, True, threads=2, limit=None)
+        one.reset(0), batch.reset(0)
+        rng = np.random.default_rng(2)
+        terminations = 0
+        for _ in range(120):
+            actions = rng.uniform(-1, 1, (3, one.morphology.act_dim)).astype(np.float32)
+            a, b = one.step(actions, 0), batch.step(actions, 0)
+            _same_step(a, b)
+            terminations += a[2].sum()
+        assert terminations > 0
+
+
+def test_a_saved_batch_state_resumes_in_either_kind_of_task_envs():
+    """A state saved from a batch loads into the one-by-one envs and into a fresh batch, and all
+    three continue identically: checkpoints do not depend on how the envs were stepped."""
+    src = _task_envs("Wolf", True, limit=9)
+    src.reset(3)
+    rng = np.random.default_rng(4)
+    for _ in range(13):
+        src.step(rng.uniform(-1, 1, (3, src.morphology.act_dim)).astype(np.float32), 0)
+    state = src.state_dict()
+    others = [_task_envs("Wolf", False, limit=9), _task_envs("Wolf", True, limit=9)]
+    for other in others:
+        other.reset(99)  # a different state, overwritten by the load
+        other.load_state_dict(state)
+    for _ in range(20):
+        actions = rng.uniform(-1, 1, (3, src.morphology.act_dim)).astype(np.float32)
+        ref = src.step(actions, 0)
+        for other in others:
+            _same_step(ref, other.step(actions, 0))
+
+
+def test_a_batch_runs_each_env_on_its_own_model():
+    """Envs built with mass and strength scales step on their edited models in the batch."""
+    one = _task_envs("Horse", False, mass_scale=1.3, strength_scale=0.7)
+    batch = _task_envs("Horse", True, mass_scale=1.3, strength_scale=0.7)
+    plain = _task_envs("Horse", True)
+    one.reset(0), batch.reset(0), plain.reset(0)
+    actions = np.full((3, one.morphology.act_dim), 0.8, dtype=np.float32)
+    for _ in range(10):
+        a, b, c = one.step(actions, 0), batch.step(actions, 0), plain.step(actions, 0)
+        _same_step(a, b)
+    assert not np.array_equal(a[0], c[0])
+
+
+def test_envs_that_cannot_batch_are_stepped_one_by_one_or_refused():
+    from mtnerve.envs.batched import WalkerBatch
+    from mtnerve.ppo.rollout import TaskEnvs
+
+    wrapped = lambda: gym.wrappers.ClipReward(gym.make(mtnerve.env_id("Hopper"), disable_env_checker=True), -1, 1)
+    assert TaskEnvs([wrapped] * 2).batch is None  # automatic: falls back
+    with pytest.raises(ValueError, match="env 0 cannot run in a WalkerBatch: its wrapper ClipReward"):
+        TaskEnvs([wrapped] * 2, batched=True)
+    mixed = [gym.make(mtnerve.env_id("Hopper")), gym.make(mtnerve.env_id("Wolf"))]
+    with pytest.raises(ValueError, match="env 1 is not the same task as env 0"):
+        WalkerBatch(mixed)
+    with pytest.raises(ValueError, match="different time limits"):
+        WalkerBatch([gym.make(mtnerve.env_id("Hopper"), max_episode_steps=5), gym.make(mtnerve.env_id("Hopper"))])
+    batch = WalkerBatch([gym.make(mtnerve.env_id("Hopper"))] * 1)
+    batch.reset([0])
+    with pytest.raises(ValueError, match=r"actions have shape \(1, 2\), expected \(1, 3\)"):
+        batch.step(np.zeros((1, 2)))
+
+
+def torch_equal(a, b):
+    import torch
+
+    return torch.equal(a, b)

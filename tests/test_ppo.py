@@ -141,7 +141,8 @@ def test_rollout_bootstraps_time_limit_truncations_with_the_final_observation(bo
 
 
 def test_threaded_env_stepping_gives_the_same_rollout(bodies):
-    """Envs stepped on 2 or 3 threads fill the buffer exactly as one thread does, episode ends and
+    """Envs stepped one by one on 2 or 3 Python threads, or as one MuJoCo Batch per body on 1, 2 or
+    3 threads, fill the buffer exactly as one thread stepping them one by one does, episode ends and
     resets included (3 envs per task: an uneven split), and report the episodes in the same order."""
     import gymnasium as gym
 
@@ -150,23 +151,24 @@ def test_threaded_env_stepping_gives_the_same_rollout(bodies):
     cfg = tiny_config()
     policy = build_model(cfg.model, bodies)
 
-    def rollout(threads):
+    def rollout(threads, batched):
         tasks = []
         for i, m in enumerate(bodies):  # short time limits: every env ends an episode and resets
             make = lambda name=m.name: gym.make(f"mtnerve/Walker-{name}-v0", max_episode_steps=7, disable_env_checker=True)
-            tasks.append(TaskEnvs([make] * 3))
+            tasks.append(TaskEnvs([make] * 3, threads=threads, batched=batched))
             tasks[-1].reset(seed=10 * i)
         buffer = RolloutBuffer(16, 3, [m.obs_dim for m in bodies], [m.act_dim for m in bodies])
         torch.manual_seed(0)
         stepper = EnvStepper(tasks, threads)
+        assert (stepper._pool is not None) == (threads > 1 and not batched)
         times = collect_rollout(policy, tasks, buffer, ObsNormalizer(), None, 16, stepper)
         stepper.close()
         return buffer, [(e.task, e.ret, e.length) for e in times.episodes]
 
-    one, episodes = rollout(1)
+    one, episodes = rollout(1, batched=False)
     assert one.truncated.any() and len(episodes) > 0
-    for threads in (2, 3):
-        other, other_episodes = rollout(threads)
+    for threads, batched in ((2, False), (3, False), (1, True), (2, True), (3, True)):
+        other, other_episodes = rollout(threads, batched)
         assert other_episodes == episodes
         for name in ("rewards", "values", "logprobs", "terminated", "truncated", "final_values", "last_values"):
             assert torch.equal(getattr(other, name), getattr(one, name)), name

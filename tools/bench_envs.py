@@ -7,8 +7,9 @@ end; raw is ``frame_skip`` calls of ``mj_step`` per control step with the same a
 
 Also times gymnasium's ``Walker2d-v5`` the same way (the env on SB3's side of ``bench_training.py``),
 so the per-step cost of the two sides' simulators can be compared, and the rollout's env stepping
-(:class:`mtnerve.ppo.rollout.EnvStepper`, 8 envs of every walker per control step as in the multi-task
-configs) on 1 and on 2 threads, interleaved.
+(8 envs of every walker per control step as in the multi-task configs), interleaved: each walker's
+envs as a plain list (:class:`mtnerve.ppo.rollout.EnvStepper` on 1 and 2 Python threads) and as one
+:class:`mtnerve.envs.batched.WalkerBatch` (on 1 and 2 MuJoCo threads).
 
 Last line: ``env_over_raw=<lowest ratio over the five walkers>``.
 """
@@ -46,27 +47,39 @@ def raw_rate(model: mujoco.MjModel, data: mujoco.MjData, actions: np.ndarray, fr
     return len(actions) / (time.perf_counter() - t0)
 
 
-def stepper_rates(threads: tuple[int, ...], steps: int, rounds: int, envs_per_walker: int = 8) -> dict[int, float]:
-    """Env steps/s of EnvStepper over every walker's ``envs_per_walker`` envs, per thread count (median)."""
+def stepper_rates(steps: int, rounds: int, envs_per_walker: int = 8) -> dict[str, float]:
+    """Env steps/s of the rollout's env stepping over every walker's ``envs_per_walker`` envs
+    (median of interleaved rounds): :class:`TaskEnvs` as a plain list of envs (EnvStepper on 1 and
+    on 2 Python threads) and as one ``WalkerBatch`` per walker (on 1 and on 2 MuJoCo threads)."""
     from mtnerve.ppo.rollout import EnvStepper, TaskEnvs
 
-    tasks = [TaskEnvs([lambda w=w: gym.make(mtnerve.env_id(w), disable_env_checker=True)] * envs_per_walker) for w in mtnerve.WALKERS]
-    for i, task in enumerate(tasks):
-        task.reset(seed=10 * i)
+    def make(batched: bool, threads: int) -> list[TaskEnvs]:
+        tasks = [TaskEnvs([lambda w=w: gym.make(mtnerve.env_id(w), disable_env_checker=True)] * envs_per_walker,
+                          threads=threads, batched=batched) for w in mtnerve.WALKERS]  # fmt: skip
+        for i, task in enumerate(tasks):
+            task.reset(seed=10 * i)
+        return tasks
+
     rng = np.random.default_rng(0)
+    variants = {
+        "list, 1 thread": EnvStepper(make(False, 1), 1),
+        "list, 2 threads": EnvStepper(make(False, 1), 2),
+        "batch, 1 thread": EnvStepper(make(True, 1), 1),
+        "batch, 2 threads": EnvStepper(make(True, 2), 1),
+    }
+    tasks = next(iter(variants.values())).tasks
     actions = [[rng.uniform(-1, 1, (t.n, t.morphology.act_dim)).astype(np.float32) for t in tasks] for _ in range(steps)]
-    steppers = {k: EnvStepper(tasks, k) for k in threads}
-    rates: dict[int, list[float]] = {k: [] for k in threads}
+    rates: dict[str, list[float]] = {k: [] for k in variants}
     for _ in range(rounds):
-        for k, stepper in steppers.items():
+        for k, stepper in variants.items():
             t0 = time.perf_counter()
             for a in actions:
                 stepper.step(a)
             rates[k].append(steps * sum(t.n for t in tasks) / (time.perf_counter() - t0))
-    for stepper in steppers.values():
+    for stepper in variants.values():
         stepper.close()
-    for task in tasks:
-        task.close()
+        for task in stepper.tasks:
+            task.close()
     return {k: statistics.median(v) for k, v in rates.items()}
 
 
@@ -103,9 +116,10 @@ def main() -> None:
     ref.close()
     per_step = "  ".join(f"{walker} {1e6 / e:.0f}" for walker, e, _, _ in rows)
     print(f"µs per control step: {per_step}  |  gymnasium Walker2d-v5 (SB3's side of bench_training) {1e6 / ref_rate:.0f}")
-    threaded = stepper_rates((1, 2), max(args.steps // 10, 50), args.rounds)
-    print(f"rollout env stepping, 8 envs x 5 walkers per control step (EnvStepper): 1 thread {threaded[1]:.0f} env steps/s, "
-          f"2 threads {threaded[2]:.0f} ({threaded[2] / threaded[1]:.2f}x)")  # fmt: skip
+    rates = stepper_rates(max(args.steps // 10, 50), args.rounds)
+    base = rates["list, 1 thread"]
+    shown = ", ".join(f"{k} {v:.0f} ({v / base:.2f}x)" for k, v in rates.items())
+    print(f"rollout env stepping, 8 envs x 5 walkers per control step, env steps/s: {shown}")
     print(f"env_over_raw={min(row[3] for row in rows):.2f}")
 
 

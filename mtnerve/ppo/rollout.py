@@ -1,7 +1,8 @@
 """Rollout collection: every environment of every body, one batched policy forward per control step.
 
-Each body's environments are a plain list stepped in a loop with manual reset (:class:`TaskEnvs`)
-rather than a ``gymnasium.vector.SyncVectorEnv``: the environments have different observation
+Each body's environments are one batch of MuJoCo simulations (:class:`TaskEnvs` over a
+:class:`~mtnerve.envs.batched.WalkerBatch`; a plain list stepped in a loop where an env cannot
+batch), reset by hand, rather than a ``gymnasium.vector.SyncVectorEnv``: the environments have different observation
 shapes across bodies anyway, manual reset keeps the final observation of a truncated episode in
 hand for bootstrapping without autoreset bookkeeping, and it skips the vector env's per-step info
 merging (``tools/bench_training.py`` measures both).
@@ -35,21 +36,34 @@ class Episode:
 
 
 class TaskEnvs:
-    """The ``n`` environments of one body, stepped one after another, reset by hand when done."""
+    """The ``n`` environments of one body, reset by hand when done.
 
-    def __init__(self, env_fns: Sequence[Callable[[], gym.Env]]) -> None:
+    Stepped as one :class:`~mtnerve.envs.batched.WalkerBatch` (one MuJoCo ``Batch`` call on
+    ``threads`` threads, the bookkeeping on arrays) when every env allows it, which every env that
+    ``gym.make`` builds for a walker does; otherwise one after another (``batched=False`` forces
+    that; ``batched=True`` raises where batching is impossible). Both give the same numbers."""
+
+    def __init__(self, env_fns: Sequence[Callable[[], gym.Env]], threads: int = 1, batched: bool | None = None) -> None:
+        from mtnerve.envs.batched import WalkerBatch, batch_plan
+
         self.envs = [fn() for fn in env_fns]
         self.n = len(self.envs)
         self.morphology: Morphology = self.envs[0].unwrapped.morphology
         space = self.envs[0].action_space
         self.low, self.high = space.low.astype(np.float32), space.high.astype(np.float32)
-        self.obs = np.zeros((self.n, self.morphology.obs_dim), dtype=np.float32)
+        if batched is None:
+            batched = all(not isinstance(batch_plan(env), str) for env in self.envs)
+        self.batch = WalkerBatch(self.envs, threads) if batched else None
+        self.obs = self.batch.obs if self.batch is not None else np.zeros((self.n, self.morphology.obs_dim), dtype=np.float32)
         self.ep_return = np.zeros(self.n)
         self.ep_length = np.zeros(self.n, dtype=np.int64)
 
     def reset(self, seed: int) -> np.ndarray:
-        for j, env in enumerate(self.envs):
-            self.obs[j], _ = env.reset(seed=seed + j)
+        if self.batch is not None:
+            self.batch.reset([seed + j for j in range(self.n)])
+        else:
+            for j, env in enumerate(self.envs):
+                self.obs[j], _ = env.reset(seed=seed + j)
         self.ep_return[:] = 0.0
         self.ep_length[:] = 0
         return self.obs
@@ -59,14 +73,23 @@ class TaskEnvs:
         final_obs {env: obs}, finished episodes)``. ``next_obs`` holds the reset observation where an
         episode ended; its last observation is in ``final_obs``."""
         actions = self.clip(actions)
-        return self.record(task, [self.step_env(j, actions[j]) for j in range(self.n)])
+        if self.batch is None:
+            return self.record(task, [self.step_env(j, actions[j]) for j in range(self.n)])
+        obs, reward, terminated, truncated, final_obs, distance = self.batch.step(actions)
+        self.ep_return += reward
+        self.ep_length += 1
+        finished = []
+        for j in final_obs:  # in env order
+            finished.append(Episode(task, float(self.ep_return[j]), int(self.ep_length[j]), float(distance[j])))
+            self.ep_return[j], self.ep_length[j] = 0.0, 0
+        return obs, reward, terminated, truncated, final_obs, finished
 
     def clip(self, actions: np.ndarray) -> np.ndarray:
         return np.clip(actions, self.low, self.high)
 
     def step_env(self, j: int, action: np.ndarray) -> tuple:
-        """Step env ``j`` with an already clipped action, resetting it when its episode ends:
-        ``(obs after the step or the reset, reward, terminated, truncated, info, final obs or None)``.
+        """Step env ``j`` (unbatched envs) with an already clipped action, resetting it when its episode
+        ends: ``(obs after the step or the reset, reward, terminated, truncated, info, final obs or None)``.
         Touches env ``j`` only, so different envs may step in different threads."""
         env = self.envs[j]
         obs, r, term, trunc, info = env.step(action)
@@ -101,8 +124,9 @@ class TaskEnvs:
             "obs": torch.from_numpy(self.obs.copy()),
             "ep_return": torch.from_numpy(self.ep_return.copy()),
             "ep_length": torch.from_numpy(self.ep_length.copy()),
-            "envs": [dict(env.unwrapped.get_state(), elapsed=_elapsed_steps(env)) for env in self.envs],
-        }
+            "envs": [self.batch.get_state(j) for j in range(self.n)] if self.batch is not None
+            else [dict(env.unwrapped.get_state(), elapsed=_elapsed_steps(env)) for env in self.envs],
+        }  # fmt: skip
 
     def load_state_dict(self, state: dict) -> None:
         """Restore :meth:`state_dict` (after :meth:`reset`, which readies the wrappers)."""
@@ -111,7 +135,10 @@ class TaskEnvs:
                 f"saved state holds {len(state['envs'])} envs with observations {tuple(state['obs'].shape)}; "
                 f"this task has {self.n} envs with {self.obs.shape}"
             )
-        for env, saved in zip(self.envs, state["envs"]):
+        for j, (env, saved) in enumerate(zip(self.envs, state["envs"])):
+            if self.batch is not None:
+                self.batch.set_state(j, saved)
+                continue
             env.unwrapped.set_state(saved)
             limit = _time_limit(env)
             if limit is not None and saved["elapsed"] is not None:
@@ -143,14 +170,15 @@ def _elapsed_steps(env: gym.Env) -> int | None:
 
 
 class EnvStepper:
-    """Steps every env of every task once per control step, on ``threads`` Python threads.
+    """Steps every env of every task once per control step.
 
-    MuJoCo's ``mj_step`` releases the GIL, so envs stepped in two threads overlap their physics:
-    Walker-Wolf envs each stepped 3000 times in their own thread ran 1.8× faster on 2 threads; with
-    the hand-off at every control step of a rollout, 40 envs step about 1.25× faster
-    (``tools/bench_envs.py``, its EnvStepper line). Thread ``k`` takes envs
-    ``k, k + threads, …`` of every task (thread 0 is the caller's); the results are recorded in env
-    order, so the rollout is the same on any number of threads (``tests/test_ppo.py``)."""
+    Batched tasks (:class:`TaskEnvs` over a ``WalkerBatch``) step themselves on MuJoCo's threads.
+    The others step on ``threads`` Python threads: MuJoCo's ``mj_step`` releases the GIL, so envs
+    stepped in two threads overlap their physics (Walker-Wolf envs each stepped 3000 times in their
+    own thread ran 1.8× faster on 2 threads; with the hand-off at every control step of a rollout,
+    40 envs stepped about 1.25× faster). Thread ``k`` takes envs ``k, k + threads, …`` of every
+    unbatched task (thread 0 is the caller's); the results are recorded in env order, so the rollout
+    is the same on any number of threads (``tests/test_ppo.py``)."""
 
     def __init__(self, tasks: Sequence[TaskEnvs], threads: int = 1) -> None:
         if threads < 1:
@@ -158,25 +186,32 @@ class EnvStepper:
         self.tasks = list(tasks)
         self.threads = threads
         self._pool = None
-        if threads > 1:
+        if threads > 1 and any(task.batch is None for task in self.tasks):
             from concurrent.futures import ThreadPoolExecutor
 
             self._pool = ThreadPoolExecutor(threads - 1, thread_name_prefix="mtnerve-env")
 
     def step(self, actions: Sequence[np.ndarray]) -> list[tuple]:
         """``actions[i]`` ``(n_i, act_dim_i)`` → one :meth:`TaskEnvs.step` result per task."""
-        if self._pool is None:
-            return [task.step(a, i) for i, (task, a) in enumerate(zip(self.tasks, actions))]
-        clipped = [task.clip(a) for task, a in zip(self.tasks, actions)]
+        out: list[tuple | None] = [None] * len(self.tasks)
+        listed = []
+        for i, (task, a) in enumerate(zip(self.tasks, actions)):
+            if task.batch is not None or self._pool is None:
+                out[i] = task.step(a, i)
+            else:
+                listed.append(i)
+        if not listed:
+            return out
+        clipped = {i: self.tasks[i].clip(actions[i]) for i in listed}
 
         def work(k: int) -> list[tuple]:
-            return [task.step_env(j, clipped[i][j]) for i, task in enumerate(self.tasks) for j in range(k, task.n, self.threads)]
+            return [self.tasks[i].step_env(j, clipped[i][j]) for i in listed for j in range(k, self.tasks[i].n, self.threads)]
 
         futures = [self._pool.submit(work, k) for k in range(1, self.threads)]
         parts = [iter(work(0))] + [iter(f.result()) for f in futures]
-        out = []
-        for i, task in enumerate(self.tasks):  # back into env order: thread j % threads stepped env j
-            out.append(task.record(i, [next(parts[j % self.threads]) for j in range(task.n)]))
+        for i in listed:  # back into env order: thread j % threads stepped env j
+            task = self.tasks[i]
+            out[i] = task.record(i, [next(parts[j % self.threads]) for j in range(task.n)])
         return out
 
     def close(self) -> None:
