@@ -22,7 +22,11 @@ from collections.abc import Sequence
 import gymnasium as gym
 import mujoco
 import numpy as np
-from mujoco.batch import Batch
+
+try:  # MuJoCo 4.0 and later; with an older one every env steps on its own (TaskEnvs falls back)
+    from mujoco.batch import Batch
+except ImportError:  # pragma: no cover - the pinned environment has it
+    Batch = None
 
 from mtnerve.envs.walker_env import WalkerEnv
 from mtnerve.morphology import QVEL_CLIP
@@ -35,6 +39,8 @@ _PASSIVE_WRAPPERS = (gym.wrappers.OrderEnforcing, gym.wrappers.PassiveEnvChecker
 def batch_plan(env: gym.Env) -> tuple[WalkerEnv, int | None] | str:
     """``(the WalkerEnv, its TimeLimit's max_episode_steps or None)`` if ``env`` can run in a
     :class:`WalkerBatch` with the same numbers, else the reason it cannot (a string)."""
+    if Batch is None:
+        return f"mujoco {mujoco.__version__} has no mujoco.batch (MuJoCo 4.0 or later has)"
     limit: int | None = None
     e = env
     while isinstance(e, gym.Wrapper):
