@@ -1,5 +1,6 @@
 """The PPO update, normalisation and reward scaling."""
 
+import shutil
 from pathlib import Path
 
 import gymnasium
@@ -71,6 +72,38 @@ def test_task_weighting_averages_each_bodys_mean_loss(bodies):
     torch.testing.assert_close(both, (singles[0] + singles[1]) / 2)
     per_sample, _ = ppo_loss(policy, mb, tiny_config("ppo.norm_adv=false", "ppo.task_weighting=sample").ppo)
     torch.testing.assert_close(per_sample, (96 * singles[0] + 10 * singles[1]) / 106)
+
+
+@pytest.mark.skipif(shutil.which("g++") is None, reason="no C++ compiler to build the kernels")
+@pytest.mark.parametrize("kind", ["nervenet", "mlp"])
+@pytest.mark.parametrize("options", [(), ("ppo.clip_value_loss=true",), ("ppo.task_weighting=sample", "ppo.norm_adv=false")])
+def test_the_fused_loss_equals_the_pytorch_loss_and_its_gradients(kind, options, bodies):
+    """The C++ loss (one autograd node) against the same loss in PyTorch ops: value, parts and every
+    parameter's gradient, on unequal group sizes and a moved policy, so that ratios leave the clip
+    range and value clipping binds for some samples."""
+    torch.manual_seed(0)
+    cfg = tiny_config("ppo.clip_coef=0.1", *options, kind=kind)
+    policy = build_model(cfg.model, bodies)
+    batches = fixed_batches(policy, bodies)
+    batches[1] = TaskBatch(*(x[:37] for x in vars(batches[1]).values()))
+    with torch.no_grad():
+        for p in policy.parameters():
+            p.add_(0.1 * torch.randn_like(p))
+    mb = full_minibatch(batches)
+    results = []
+    for fused in (True, False):
+        policy.zero_grad()
+        loss, parts = ppo_loss(policy, mb, cfg.ppo, fused=fused)
+        assert (type(loss.grad_fn).__name__ == "_PPOLossBackward") == fused
+        loss.backward()
+        results.append((loss.detach(), parts, [p.grad.clone() for p in policy.parameters()]))
+    (loss_f, parts_f, grads_f), (loss_t, parts_t, grads_t) = results
+    assert 0.05 < parts_t["clipfrac"] < 0.95  # both branches of the clipped surrogate are exercised
+    torch.testing.assert_close(loss_f, loss_t, rtol=1e-5, atol=1e-6)
+    for key in parts_t:
+        torch.testing.assert_close(parts_f[key], parts_t[key], rtol=1e-5, atol=1e-6)
+    for gf, gt in zip(grads_f, grads_t):
+        torch.testing.assert_close(gf, gt, rtol=1e-4, atol=1e-6)
 
 
 def test_non_finite_loss_stops_the_update_before_the_weights_change(bodies):

@@ -11,7 +11,7 @@ On one fixed batch of random observations (2048 samples per body, the config's m
 - the Adam step with PyTorch's fused kernel and with the per-parameter loop;
 - one epoch at 1 and at 2 torch threads;
 - the update's cost per sample at minibatches of 32, 64 and 128 samples per body;
-- the PPO loss alone (forward and backward from a fixed policy output) per minibatch;
+- the PPO loss alone (forward and backward from a fixed policy output) per minibatch, in C++ and in PyTorch ops;
 - minibatches of 2 samples per body (10 per update, so the per-update checks hardly count): the
   update's fixed cost per minibatch (Python, dispatch, the per-call floor of every matmul), which the
   real minibatch pays on top of its arithmetic;
@@ -66,8 +66,9 @@ def seconds(fn, repeat: int = 1) -> float:
     return (time.perf_counter() - t) / repeat
 
 
-def loss_only(policy, batches: list[TaskBatch], cfg) -> callable:
-    """``ppo_loss`` and its backward on one minibatch, from a fixed policy output (the network not run)."""
+def loss_only(policy, batches: list[TaskBatch], cfg, fused: bool = True) -> callable:
+    """``ppo_loss`` and its backward on one minibatch, from a fixed policy output (the network not run):
+    the C++ loss (``fused``) or the PyTorch-ops one."""
     sizes = [b.obs.shape[0] for b in batches]
     offsets = torch.tensor([0, *torch.tensor(sizes).cumsum(0).tolist()])
     mb = make_minibatch(batches, minibatch_indices(sizes, cfg.minibatch_size)[0], offsets)
@@ -79,7 +80,7 @@ def loss_only(policy, batches: list[TaskBatch], cfg) -> callable:
         mean, log_std, value = ([x * 1 for x in part] for part in leaves)
         return PolicyOutput(mean=mean, log_std=log_std, value=value)
 
-    return lambda: ppo_loss(fixed, mb, cfg)[0].backward()
+    return lambda: ppo_loss(fixed, mb, cfg, fused=fused)[0].backward()
 
 
 def bf16_variants_ab(updater: PPOUpdater, one: list[TaskBatch], rounds: int) -> dict[str, float]:
@@ -178,7 +179,7 @@ def main(argv: list[str] | None = None) -> int:
         p.grad = torch.zeros_like(p)
     adams = {"fused": torch.optim.Adam(params, lr=0.0, fused=True), "loop": torch.optim.Adam(params, lr=0.0, foreach=False)}
 
-    loss = loss_only(policy, batches, cfg.ppo)
+    losses = {"fused C++": loss_only(policy, batches, cfg.ppo), "PyTorch ops": loss_only(policy, batches, cfg.ppo, fused=False)}
     times: dict[str, list[float]] = {}
     seconds(lambda: updater.update(batches))  # warm-up
     fused = kernels.extension() is not None
@@ -218,7 +219,8 @@ def main(argv: list[str] | None = None) -> int:
             per = seconds(lambda: updater.update(batches)) / (2048 * len(bodies))
             times.setdefault(f"update per sample, minibatch {k} per body (us)", []).append(1e6 * per)
         updater.cfg.minibatch_size = minibatch
-        times.setdefault("PPO loss forward + backward, one minibatch (ms)", []).append(1e3 * seconds(loss, 100))
+        for name, loss in losses.items():
+            times.setdefault(f"PPO loss forward + backward, one minibatch, {name} (ms)", []).append(1e3 * seconds(loss, 100))
 
     if fused:
         ab = bf16_variants_ab(updater, fixed_batches(policy, bodies, minibatch // len(bodies)), rounds=4 * args.reps)

@@ -606,6 +606,158 @@ std::vector<torch::Tensor> step_backward(const std::vector<torch::Tensor>& grads
 
 }  // namespace
 
+
+// ------------------------------------------------------------------------------------------ the PPO loss
+// The clipped-surrogate PPO loss of one minibatch of G groups (mtnerve/ppo/ppo.py's ppo_loss, whose module
+// docstring has the formulas), forward and backward in one pass each over the B samples instead of ~80 small
+// PyTorch ops forward and ~100 backward. Group g: means (k_g, A_g), log_std (A_g,), values (k_g,), actions
+// (k_g, A_g); per sample, concatenated over the groups in order: old log-probs, advantages, returns, old
+// values (B,); per group a sample weight w_g (1 / (G k_g) per task, or 1 / B). Elementwise math in float32,
+// sums in double. Gradients follow PyTorch's rules where branches meet: max(a, b) splits ties in half, clamp
+// passes its bounds. → {loss, policy_loss, value_loss, entropy, approx_kl, clipfrac (0-dim float32),
+// saved (B, 4): rho, dL/dlogp factor, dL/dv factor, advantage (the backward's per-sample state)}.
+namespace {
+constexpr double kHalfLog2Pi = 0.91893853320467274178;  // 0.5 log(2 pi)
+
+void check_groups(const std::vector<torch::Tensor>& means, const std::vector<torch::Tensor>& log_stds,
+                  const std::vector<torch::Tensor>& values, const std::vector<torch::Tensor>& actions,
+                  const std::vector<double>& group_w, int64_t B) {
+  const size_t G = means.size();
+  TORCH_CHECK(log_stds.size() == G && values.size() == G && actions.size() == G && group_w.size() == G,
+              "ppo_loss: one mean, log std, value, action block and weight per group");
+  int64_t rows = 0;
+  for (size_t g = 0; g < G; ++g) {
+    TORCH_CHECK(means[g].dim() == 2 && actions[g].sizes() == means[g].sizes(), "ppo_loss: means and actions (k, A)");
+    TORCH_CHECK(log_stds[g].dim() == 1 && log_stds[g].size(0) == means[g].size(1), "ppo_loss: log std (A,)");
+    TORCH_CHECK(values[g].dim() == 1 && values[g].size(0) == means[g].size(0), "ppo_loss: values (k,)");
+    rows += means[g].size(0);
+  }
+  TORCH_CHECK(rows == B, "ppo_loss: the groups hold ", rows, " samples, the per-sample tensors ", B);
+}
+}  // namespace
+
+std::vector<torch::Tensor> ppo_loss_forward(const std::vector<torch::Tensor>& means_in,
+                                            const std::vector<torch::Tensor>& log_stds_in,
+                                            const std::vector<torch::Tensor>& values_in,
+                                            const std::vector<torch::Tensor>& actions_in, const torch::Tensor& old_logp_in,
+                                            const torch::Tensor& adv_in, const torch::Tensor& returns_in,
+                                            const torch::Tensor& old_v_in, const std::vector<double>& group_w,
+                                            double clip, double vf_coef, double ent_coef, bool clip_value,
+                                            bool norm_adv) {
+  const int64_t B = old_logp_in.numel();
+  check_groups(means_in, log_stds_in, values_in, actions_in, group_w, B);
+  auto flat = [](const torch::Tensor& t, const char* name) {
+    auto c = t.contiguous();
+    check(c, name);
+    return c;
+  };
+  const auto old_logp = flat(old_logp_in, "old log-probs"), adv_t = flat(adv_in, "advantages");
+  const auto ret_t = flat(returns_in, "returns"), old_v = flat(old_v_in, "old values");
+  TORCH_CHECK(adv_t.numel() == B && ret_t.numel() == B && old_v.numel() == B, "ppo_loss: per-sample tensors (B,)");
+  const float *OL = old_logp.data_ptr<float>(), *AD = adv_t.data_ptr<float>(), *R = ret_t.data_ptr<float>(),
+              *OV = old_v.data_ptr<float>();
+
+  // Advantages normalised over the minibatch: (A - mean) / (std + 1e-8), std with Bessel's correction.
+  std::vector<float> adv(AD, AD + B);
+  if (norm_adv && B > 1) {
+    double mean = 0, var = 0;
+    for (int64_t i = 0; i < B; ++i) mean += AD[i];
+    mean /= B;
+    for (int64_t i = 0; i < B; ++i) var += (AD[i] - mean) * (AD[i] - mean);
+    const double sd = std::sqrt(var / (B - 1));
+    for (int64_t i = 0; i < B; ++i) adv[i] = static_cast<float>((AD[i] - mean) / (sd + 1e-8));
+  }
+  auto saved = torch::empty({B, 4}, old_logp.options());
+  float* S = saved.data_ptr<float>();
+  double pg = 0, vl = 0, ent = 0, kl = 0, clipped = 0;
+  const float lo = static_cast<float>(1 - clip), hi = static_cast<float>(1 + clip), c = static_cast<float>(clip);
+  int64_t i = 0;
+  for (size_t g = 0; g < means_in.size(); ++g) {
+    const auto mean = flat(means_in[g], "means"), act = flat(actions_in[g], "actions");
+    const auto ls = flat(log_stds_in[g], "log std"), val = flat(values_in[g], "values");
+    const int64_t k = mean.size(0), A = mean.size(1);
+    const float *M = mean.data_ptr<float>(), *X = act.data_ptr<float>(), *L = ls.data_ptr<float>(),
+                *V = val.data_ptr<float>();
+    const float w = static_cast<float>(group_w[g]);
+    double ent_g = 0;
+    for (int64_t a = 0; a < A; ++a) ent_g += L[a] + 0.5 * (1.0 + 2 * kHalfLog2Pi);
+    ent += group_w[g] * k * ent_g;
+    for (int64_t r = 0; r < k; ++r, ++i) {
+      double logp = 0;
+      for (int64_t a = 0; a < A; ++a) {
+        const float z = (X[r * A + a] - M[r * A + a]) * std::exp(-L[a]);
+        logp += -0.5f * z * z - L[a] - static_cast<float>(kHalfLog2Pi);
+      }
+      const float lr = static_cast<float>(logp) - OL[i], rho = std::exp(lr);
+      const float u1 = -adv[i] * rho, rc = std::min(std::max(rho, lo), hi), u2 = -adv[i] * rc;
+      pg += w * std::max(u1, u2);
+      // d max(u1, u2) / d rho: u1's path always, u2's only inside the clamp; ties split in half.
+      const float g1 = u1 > u2 ? 1.f : (u1 < u2 ? 0.f : 0.5f);
+      const float g2 = (1.f - g1) * (rho >= lo && rho <= hi ? 1.f : 0.f);
+      S[i * 4 + 0] = rho;
+      S[i * 4 + 1] = w * (-adv[i]) * (g1 + g2) * rho;  // dL/dlogp_i
+      const float e = V[r] - R[i];
+      float dv;
+      if (clip_value) {
+        const float dvo = V[r] - OV[i], inside = (dvo >= -c && dvo <= c) ? 1.f : 0.f;
+        const float vc = OV[i] + std::min(std::max(dvo, -c), c), e2 = vc - R[i];
+        const float l1 = e * e, l2 = e2 * e2;
+        vl += w * 0.5 * std::max(l1, l2);
+        const float h1 = l1 > l2 ? 1.f : (l1 < l2 ? 0.f : 0.5f);
+        dv = h1 * e + (1.f - h1) * e2 * inside;
+      } else {
+        vl += w * 0.5 * e * e;
+        dv = e;
+      }
+      S[i * 4 + 2] = static_cast<float>(vf_coef) * w * dv;  // dL/dv_i
+      S[i * 4 + 3] = adv[i];
+      kl += (rho - 1.f) - lr;
+      clipped += std::abs(rho - 1.f) > c ? 1 : 0;
+    }
+  }
+  auto scalar = [&](double v) { return torch::full({}, static_cast<float>(v), old_logp.options()); };
+  const double loss = pg + vf_coef * vl - ent_coef * ent;
+  return {scalar(loss), scalar(pg), scalar(vl), scalar(ent), scalar(kl / B), scalar(clipped / B), saved};
+}
+
+// grad: dL of the loss (0-dim); saved from the forward → {d means per group, d log std per group, d values per group}.
+std::vector<torch::Tensor> ppo_loss_backward(const torch::Tensor& grad, const std::vector<torch::Tensor>& means_in,
+                                             const std::vector<torch::Tensor>& log_stds_in,
+                                             const std::vector<torch::Tensor>& actions_in, const torch::Tensor& saved,
+                                             const std::vector<double>& group_w, double ent_coef) {
+  const float g0 = grad.item<float>();
+  const float* S = saved.data_ptr<float>();
+  std::vector<torch::Tensor> dmeans, dlogs, dvals;
+  int64_t i = 0;
+  for (size_t g = 0; g < means_in.size(); ++g) {
+    const auto mean = means_in[g].contiguous(), act = actions_in[g].contiguous(), ls = log_stds_in[g].contiguous();
+    const int64_t k = mean.size(0), A = mean.size(1);
+    const float *M = mean.data_ptr<float>(), *X = act.data_ptr<float>(), *L = ls.data_ptr<float>();
+    auto dm = torch::empty({k, A}, mean.options());
+    auto dv = torch::empty({k}, mean.options());
+    float *DM = dm.data_ptr<float>(), *DV = dv.data_ptr<float>();
+    std::vector<double> dl(A, -ent_coef * group_w[g] * k);  // the entropy term's gradient
+    std::vector<float> inv(A);
+    for (int64_t a = 0; a < A; ++a) inv[a] = std::exp(-L[a]);
+    for (int64_t r = 0; r < k; ++r, ++i) {
+      const float G = g0 * S[i * 4 + 1];
+      for (int64_t a = 0; a < A; ++a) {
+        const float z = (X[r * A + a] - M[r * A + a]) * inv[a];
+        DM[r * A + a] = G * z * inv[a];
+        dl[a] += G * (z * z - 1.f);
+      }
+      DV[r] = g0 * S[i * 4 + 2];
+    }
+    auto dls = torch::empty({A}, mean.options());
+    for (int64_t a = 0; a < A; ++a) dls.data_ptr<float>()[a] = static_cast<float>(g0 * dl[a]);
+    dmeans.push_back(dm), dlogs.push_back(dls), dvals.push_back(dv);
+  }
+  std::vector<torch::Tensor> out = dmeans;
+  out.insert(out.end(), dlogs.begin(), dlogs.end());
+  out.insert(out.end(), dvals.begin(), dvals.end());
+  return out;
+}
+
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("gru_gates_forward", &gru_gates_forward, "GRU gates: (gi, G, col, h, b_ih, b_hh) -> (h_new, rz, n)");
   m.def("gru_gates_backward", &gru_gates_backward,
@@ -617,6 +769,8 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("weight_grad", &weight_grad, "a^T b in float32 for tables a (N, K), b (N, n) (MKL's bf16 GEMM for bf16 tables)");
   m.def("fast_weight_grad", &fast_weight_grad, "whether weight_grad runs on MKL's bf16 GEMM");
   m.def("set_mkl_weight_grad", &set_mkl_weight_grad, "use MKL's bf16 GEMM in weight_grad where it exists (default on)");
+  m.def("ppo_loss_forward", &ppo_loss_forward, "the PPO loss of one minibatch and its parts (see kernels.py's ppo_loss)");
+  m.def("ppo_loss_backward", &ppo_loss_backward, "gradients of ppo_loss_forward w.r.t. means, log stds and values");
   m.def("tanh_aggregate_backward", &tanh_aggregate_backward,
         "gradient of tanh_aggregate_forward: writes the message columns of grads, returns the bias gradients");
 }

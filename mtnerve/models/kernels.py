@@ -321,3 +321,48 @@ class _Step(torch.autograd.Function):
             list(spec.sizes), *spec.aggregation.by_src, d,
         )  # fmt: skip
         return (None, None, *out)
+
+
+# ---------------------------------------------------------------------- the PPO loss
+def ppo_loss_fused(
+    means: Sequence[Tensor], log_stds: Sequence[Tensor], values: Sequence[Tensor], actions: Sequence[Tensor],
+    old_logp: Tensor, advantages: Tensor, returns: Tensor, old_values: Tensor, group_w: Sequence[float],
+    clip: float, vf_coef: float, ent_coef: float, clip_value: bool, norm_adv: bool,
+) -> tuple[Tensor, dict[str, Tensor]] | None:  # fmt: skip
+    """:func:`mtnerve.ppo.ppo.ppo_loss` after the policy's forward, in one C++ call each way
+    (``ppo_loss_forward`` / ``ppo_loss_backward`` in ``kernels.cpp``): the loss and its parts from the
+    groups' means ``(k_g, A_g)``, log stds ``(A_g,)``, values ``(k_g,)`` and actions, the samples'
+    old log-probs, advantages, returns and old values ``(B,)`` in group order, and a sample weight
+    per group. None where the C++ kernels are not in use (or an input is not a float32 CPU tensor):
+    the caller computes it in PyTorch ops, the same function (``tests/test_ppo.py`` compares both)."""
+    tensors = [*means, *log_stds, *values]
+    if not _fast(*tensors, *actions, old_logp, advantages, returns, old_values):
+        return None
+    cfg = (float(clip), float(vf_coef), float(ent_coef), bool(clip_value), bool(norm_adv))
+    loss, *parts = _PPOLoss.apply(cfg, [float(w) for w in group_w], list(actions), old_logp, advantages, returns,
+                                  old_values, len(means), *tensors)  # fmt: skip
+    return loss, dict(zip(("policy_loss", "value_loss", "entropy", "approx_kl", "clipfrac"), parts))
+
+
+class _PPOLoss(torch.autograd.Function):
+    """:func:`ppo_loss_fused`. Differentiable inputs: every group's mean, then log std, then value."""
+
+    @staticmethod
+    def forward(ctx, cfg, group_w, actions, old_logp, adv, returns, old_values, groups: int, *tensors: Tensor):
+        means, log_stds, values = tensors[:groups], tensors[groups : 2 * groups], tensors[2 * groups :]
+        clip, vf_coef, ent_coef, clip_value, norm_adv = cfg
+        out = _ext.ppo_loss_forward(list(means), list(log_stds), list(values), actions, old_logp, adv, returns,
+                                    old_values, group_w, clip, vf_coef, ent_coef, clip_value, norm_adv)  # fmt: skip
+        ctx.save_for_backward(out[-1], *means, *log_stds)
+        ctx.actions, ctx.group_w, ctx.ent_coef, ctx.groups = actions, group_w, ent_coef, groups
+        ctx.mark_non_differentiable(*out[1:-1])
+        return tuple(out[:-1])
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx, grad, *_parts):
+        saved, *rest = ctx.saved_tensors
+        groups = ctx.groups
+        means, log_stds = rest[:groups], rest[groups:]
+        grads = _ext.ppo_loss_backward(grad, list(means), list(log_stds), ctx.actions, saved, ctx.group_w, ctx.ent_coef)
+        return (None,) * 8 + tuple(grads)

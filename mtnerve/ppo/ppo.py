@@ -22,6 +22,7 @@ import torch
 from torch import Tensor
 
 from mtnerve.config import PPOConfig
+from mtnerve.models import kernels
 from mtnerve.models.base import Policy, gaussian_entropy, gaussian_log_prob
 from mtnerve.ppo.buffer import TaskBatch
 
@@ -79,23 +80,36 @@ def make_minibatch(batches: list[TaskBatch], idx: Tensor, offsets: Tensor) -> Mi
     return mb
 
 
-def ppo_loss(policy: Policy, mb: Minibatch, cfg: PPOConfig) -> tuple[Tensor, dict[str, Tensor]]:
+def ppo_loss(policy: Policy, mb: Minibatch, cfg: PPOConfig, fused: bool = True) -> tuple[Tensor, dict[str, Tensor]]:
     """The total loss of one minibatch and its parts (detached), per the module docstring.
 
-    Only the log densities are computed group by group (the bodies have different action sizes);
-    everything after runs once on the minibatch's concatenated samples, each part a weighted sum
-    with per-sample weights ``1 / (groups · k_g)`` (``task_weighting="task"``) or ``1 / B``
-    (``"sample"``), so the loss costs a fixed number of ops whatever the number of bodies."""
+    After the policy's forward, the loss and its gradient are one C++ call each way where the fused
+    kernels are in use (:func:`mtnerve.models.kernels.ppo_loss_fused`; ``fused=False`` skips it):
+    about 80 small PyTorch ops forward and 100 backward were a fixed cost of every minibatch.
+    Otherwise PyTorch ops: only the log densities are computed group by group (the bodies have
+    different action sizes); everything after runs once on the minibatch's concatenated samples,
+    each part a weighted sum with per-sample weights ``1 / (groups · k_g)``
+    (``task_weighting="task"``) or ``1 / B`` (``"sample"``). Both compute the same function
+    (``tests/test_ppo.py``)."""
     out = policy(mb.obs, mb.tasks, with_value=True)
     sizes = [a.numel() for a in mb.advantages]
+    if cfg.task_weighting == "task":
+        weights = [1.0 / (len(sizes) * k) for k in sizes]
+    else:
+        weights = [1.0 / sum(sizes)] * len(sizes)
+    if fused and all(v is not None for v in out.value):
+        res = kernels.ppo_loss_fused(
+            out.mean, out.log_std, out.value, mb.actions, torch.cat(mb.logprobs), torch.cat(mb.advantages),
+            torch.cat(mb.returns), torch.cat(mb.values), weights, cfg.clip_coef, cfg.vf_coef, cfg.ent_coef,
+            cfg.clip_value_loss, cfg.norm_adv,
+        )  # fmt: skip
+        if res is not None:
+            return res
     adv = torch.cat(mb.advantages)
     if cfg.norm_adv and adv.numel() > 1:
         adv = (adv - adv.mean()) / (adv.std() + 1e-8)
     newlogp = torch.cat([gaussian_log_prob(m, s, a) for m, s, a in zip(out.mean, out.log_std, mb.actions)])
-    if cfg.task_weighting == "task":
-        group_w = torch.tensor([1.0 / (len(sizes) * k) for k in sizes])
-    else:
-        group_w = torch.full((len(sizes),), 1.0 / sum(sizes))
+    group_w = torch.tensor(weights)
     counts = torch.tensor(sizes)
     w = group_w.repeat_interleave(counts)  # (B,): the per-sample weight of every mean
 
