@@ -106,6 +106,44 @@ def test_the_fused_loss_equals_the_pytorch_loss_and_its_gradients(kind, options,
         torch.testing.assert_close(gf, gt, rtol=1e-4, atol=1e-6)
 
 
+@pytest.mark.skipif(shutil.which("g++") is None, reason="no C++ compiler to build the kernels")
+@pytest.mark.parametrize("max_norm", [0.05, 100.0])  # clipping binds / does not
+def test_the_fused_clip_and_adam_step_equals_pytorchs(max_norm, bodies, monkeypatch):
+    """Two epochs of updates with clipping + Adam in one C++ call and with clip_grad_norm_ +
+    torch.optim.Adam, from the same weights and minibatch order: the same weights, Adam state and
+    logged gradient norm (to float32 rounding), and the C++ path ran after the first step."""
+    import copy
+
+    from mtnerve.models import kernels
+
+    calls = []
+    real = kernels.clip_adam_step
+    monkeypatch.setattr(kernels, "clip_adam_step", lambda *a: calls.append(real(*a)) or calls[-1])
+    torch.manual_seed(0)
+    cfg = tiny_config("ppo.epochs=2", f"ppo.max_grad_norm={max_norm}")
+    policy = build_model(cfg.model, bodies)
+    batches = fixed_batches(policy, bodies)
+    runs = []
+    for fused in (True, False):
+        net = copy.deepcopy(policy)
+        updater = PPOUpdater(net, cfg.ppo)
+        updater.fused_step = fused
+        torch.manual_seed(1)
+        stats = updater.update(batches)
+        runs.append((net, updater, stats))
+    (net_f, upd_f, stats_f), (net_t, upd_t, stats_t) = runs
+    assert calls[0] is None and len(calls) > 2 and all(c is not None for c in calls[1:])
+    assert stats_f["grad_norm"] == pytest.approx(stats_t["grad_norm"], rel=1e-5)
+    if max_norm < 1:
+        assert stats_t["grad_norm"] > max_norm
+    for (name, a), b in zip(net_f.named_parameters(), net_t.parameters()):
+        torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-6, msg=name)
+        sa, sb = upd_f.optimizer.state[a], upd_t.optimizer.state[b]
+        assert sa["step"].item() == sb["step"].item() == 2 * 96 * 2 // 64
+        torch.testing.assert_close(sa["exp_avg"], sb["exp_avg"], rtol=1e-4, atol=1e-8)
+        torch.testing.assert_close(sa["exp_avg_sq"], sb["exp_avg_sq"], rtol=1e-4, atol=1e-10)
+
+
 def test_non_finite_loss_stops_the_update_before_the_weights_change(bodies):
     cfg = tiny_config()
     policy = build_model(cfg.model, bodies)

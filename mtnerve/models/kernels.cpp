@@ -758,6 +758,61 @@ std::vector<torch::Tensor> ppo_loss_backward(const torch::Tensor& grad, const st
   return out;
 }
 
+
+// ------------------------------------------------------------------------------------------ clipping + Adam
+// Global gradient-norm clipping and one Adam step over every parameter in one call: the same arithmetic as
+// torch.nn.utils.clip_grad_norm_ (coef = max_norm / (norm + 1e-6), at most 1) followed by PyTorch's fused CPU
+// Adam (amsgrad, weight decay and maximize off), whose state (exp_avg, exp_avg_sq, step) it reads and advances
+// in place. The two took about 0.45 + 0.8 ms per minibatch in PyTorch for NerveNet's 51 tensors of 100k floats,
+// almost all of it per-tensor overhead. Returns the norm before clipping; a non-finite norm changes nothing.
+double clip_adam_step(const std::vector<torch::Tensor>& params, const std::vector<torch::Tensor>& grads,
+                      const std::vector<torch::Tensor>& exp_avgs, const std::vector<torch::Tensor>& exp_avg_sqs,
+                      const std::vector<torch::Tensor>& steps, double max_norm, double lr, double beta1, double beta2,
+                      double eps) {
+  const size_t n = params.size();
+  TORCH_CHECK(grads.size() == n && exp_avgs.size() == n && exp_avg_sqs.size() == n && steps.size() == n,
+              "clip_adam_step: one gradient, exp_avg, exp_avg_sq and step per parameter");
+  for (size_t i = 0; i < n; ++i) {
+    check(params[i], "parameter"), check(grads[i], "gradient"), check(exp_avgs[i], "exp_avg");
+    check(exp_avg_sqs[i], "exp_avg_sq"), check(steps[i], "step");
+    TORCH_CHECK(grads[i].numel() == params[i].numel() && exp_avgs[i].numel() == params[i].numel() &&
+                    exp_avg_sqs[i].numel() == params[i].numel() && steps[i].numel() == 1,
+                "clip_adam_step: state sizes do not match the parameter");
+  }
+  double sq = 0;
+  for (size_t i = 0; i < n; ++i) {
+    const float* g = grads[i].data_ptr<float>();
+    double part = 0;
+    const int64_t m = grads[i].numel();
+#pragma omp simd reduction(+ : part)
+    for (int64_t j = 0; j < m; ++j) part += static_cast<double>(g[j]) * g[j];
+    sq += part;
+  }
+  const double norm = std::sqrt(sq);
+  if (!std::isfinite(norm)) return norm;
+  const float coef = static_cast<float>(std::min(1.0, max_norm / (norm + 1e-6)));
+  for (size_t i = 0; i < n; ++i) {
+    float* step = steps[i].data_ptr<float>();
+    *step += 1.f;
+    const double t = *step;
+    const double bc1 = 1 - std::pow(beta1, t), bc2_sqrt = std::sqrt(1 - std::pow(beta2, t));
+    const float step_size = static_cast<float>(lr / bc1), b2 = static_cast<float>(beta2);
+    const float w1 = static_cast<float>(1 - beta1), w2 = static_cast<float>(1 - beta2);
+    const float inv_bc2 = static_cast<float>(1 / bc2_sqrt), e = static_cast<float>(eps);
+    float *p = params[i].data_ptr<float>(), *m1 = exp_avgs[i].data_ptr<float>(), *m2 = exp_avg_sqs[i].data_ptr<float>();
+    const float* g = grads[i].data_ptr<float>();
+    const int64_t m = params[i].numel();
+#pragma omp simd
+    for (int64_t j = 0; j < m; ++j) {
+      const float gj = g[j] * coef;
+      m1[j] += w1 * (gj - m1[j]);
+      m2[j] = m2[j] * b2 + w2 * gj * gj;
+      p[j] -= step_size * m1[j] / (std::sqrt(m2[j]) * inv_bc2 + e);
+    }
+  }
+  return norm;
+}
+
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("gru_gates_forward", &gru_gates_forward, "GRU gates: (gi, G, col, h, b_ih, b_hh) -> (h_new, rz, n)");
   m.def("gru_gates_backward", &gru_gates_backward,
@@ -771,6 +826,7 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("set_mkl_weight_grad", &set_mkl_weight_grad, "use MKL's bf16 GEMM in weight_grad where it exists (default on)");
   m.def("ppo_loss_forward", &ppo_loss_forward, "the PPO loss of one minibatch and its parts (see kernels.py's ppo_loss)");
   m.def("ppo_loss_backward", &ppo_loss_backward, "gradients of ppo_loss_forward w.r.t. means, log stds and values");
+  m.def("clip_adam_step", &clip_adam_step, "global-norm gradient clipping and one Adam step in place; returns the norm");
   m.def("tanh_aggregate_backward", &tanh_aggregate_backward,
         "gradient of tanh_aggregate_forward: writes the message columns of grads, returns the bias gradients");
 }

@@ -366,3 +366,37 @@ class _PPOLoss(torch.autograd.Function):
         means, log_stds = rest[:groups], rest[groups:]
         grads = _ext.ppo_loss_backward(grad, list(means), list(log_stds), ctx.actions, saved, ctx.group_w, ctx.ent_coef)
         return (None,) * 8 + tuple(grads)
+
+
+# ---------------------------------------------------------------------- gradient clipping and Adam
+def clip_adam_step(optimizer: torch.optim.Adam, max_norm: float) -> float | None:
+    """``torch.nn.utils.clip_grad_norm_(params, max_norm)`` then ``optimizer.step()``, in one C++ call
+    (``clip_adam_step`` in ``kernels.cpp``) on the optimizer's own state, which stays where PyTorch
+    keeps it (checkpoints and resume see no difference). Returns the gradient norm before clipping;
+    where it is not finite nothing changes (the caller stops the run). Returns None, having done
+    nothing, where this path does not apply: no C++ kernels, a parameter that is not a float32 CPU
+    tensor, Adam options it does not implement (weight decay, amsgrad, maximize, several groups, a
+    tensor lr), or state not yet created (the first step goes through PyTorch and creates it)."""
+    if len(optimizer.param_groups) != 1:
+        return None
+    group = optimizer.param_groups[0]
+    if group["weight_decay"] or group["amsgrad"] or group["maximize"] or isinstance(group["lr"], Tensor):
+        return None
+    params, grads, avgs, sqs, steps = [], [], [], [], []
+    for p in group["params"]:
+        if p.grad is None:
+            continue
+        state = optimizer.state.get(p)
+        if not state:
+            return None
+        params.append(p)
+        grads.append(p.grad)
+        avgs.append(state["exp_avg"])
+        sqs.append(state["exp_avg_sq"])
+        steps.append(state["step"])
+    if not params or not _fast(*params, *grads, *avgs, *sqs, *steps) or any(g.is_sparse for g in grads):
+        return None
+    beta1, beta2 = group["betas"]
+    with torch.no_grad():
+        return _ext.clip_adam_step(params, grads, avgs, sqs, steps, float(max_norm), float(group["lr"]),
+                                   float(beta1), float(beta2), float(group["eps"]))  # fmt: skip

@@ -16,6 +16,7 @@ over all samples (``"sample"``). Gradients are clipped by global norm; Adam with
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import torch
@@ -165,6 +166,7 @@ class PPOUpdater:
         self.params = [p for _, p in self.named_params]
         self.optimizer = make_adam(self.params, cfg.lr, cfg.adam_eps)
         self.lr = cfg.lr  # the current base lr (changed by the schedule)
+        self.fused_step = True  # clipping + Adam in one C++ call where it applies (False: PyTorch's)
 
     # ------------------------------------------------------------------ learning rate
     def start_iteration(self, progress: float) -> float:
@@ -190,7 +192,7 @@ class PPOUpdater:
         offsets = torch.cat([torch.zeros(1, dtype=torch.long), sizes.cumsum(0)])
         sums: dict[str, float] = {}
         steps = 0
-        grad_norm = torch.tensor(0.0)
+        grad_norm = 0.0
         epochs_run = 0
         for _ in range(cfg.epochs):
             epochs_run += 1
@@ -205,10 +207,7 @@ class PPOUpdater:
                     )
                 self.optimizer.zero_grad(set_to_none=True)
                 loss.backward()
-                grad_norm = torch.nn.utils.clip_grad_norm_(self.params, cfg.max_grad_norm)
-                if not torch.isfinite(grad_norm):
-                    raise NonFiniteError(f"gradient norm is {grad_norm.item()}; stopping before the weights change")
-                self.optimizer.step()
+                grad_norm = self._clip_and_step()
                 for k, v in parts.items():
                     sums[k] = sums.get(k, 0.0) + float(v)
                 steps += 1
@@ -229,6 +228,21 @@ class PPOUpdater:
         stats["epochs"] = epochs_run
         stats["lr"] = self.optimizer.param_groups[0]["lr"]
         return stats
+
+    def _clip_and_step(self) -> float:
+        """Clip the gradients to ``max_grad_norm`` by their global norm and take the Adam step; the
+        norm before clipping. One C++ call where it applies (:func:`mtnerve.models.kernels.clip_adam_step`,
+        the same arithmetic: the two PyTorch calls cost about 1.2 ms of per-tensor overhead per
+        minibatch), else ``clip_grad_norm_`` and ``optimizer.step()``. A non-finite norm raises
+        :class:`NonFiniteError` before the weights change."""
+        norm = kernels.clip_adam_step(self.optimizer, self.cfg.max_grad_norm) if self.fused_step else None
+        if norm is None:
+            norm = float(torch.nn.utils.clip_grad_norm_(self.params, self.cfg.max_grad_norm))
+            if math.isfinite(norm):
+                self.optimizer.step()
+        if not math.isfinite(norm):
+            raise NonFiniteError(f"gradient norm is {norm}; stopping before the weights change")
+        return norm
 
     # ------------------------------------------------------------------ state
     def state_dict(self) -> dict:
