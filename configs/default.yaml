@@ -22,6 +22,6 @@ train:
   total_steps: 150000
   seed: 0
   torch_threads: 1
-  env_threads: 2  # the envs step on both cores (MuJoCo releases the GIL); the rollout is the same on any count
+  env_threads: 2  # each body's envs step as one MuJoCo batch on both cores; the rollout is the same on any count
   precision: float32  # bfloat16: the update's propagation (message and GRU projections) in bf16, all else float32 (faster on AMX CPUs; mtnerve/precision.py)
   checkpoint_every: 5

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import gymnasium as gym
 
+from mtnerve.envs.batched import WalkerBatch
 from mtnerve.envs.walker_env import WalkerEnv
 from mtnerve.walkers import WALKER_SPECS
 
@@ -26,4 +27,4 @@ def register_envs() -> None:
         gym.register(GENERIC_ENV_ID, entry_point=entry, max_episode_steps=EPISODE_STEPS)
 
 
-__all__ = ["WalkerEnv", "register_envs", "env_id", "EPISODE_STEPS", "GENERIC_ENV_ID"]
+__all__ = ["WalkerEnv", "WalkerBatch", "register_envs", "env_id", "EPISODE_STEPS", "GENERIC_ENV_ID"]

@@ -609,8 +609,8 @@ std::vector<torch::Tensor> step_backward(const std::vector<torch::Tensor>& grads
 
 // ------------------------------------------------------------------------------------------ the PPO loss
 // The clipped-surrogate PPO loss of one minibatch of G groups (mtnerve/ppo/ppo.py's ppo_loss, whose module
-// docstring has the formulas), forward and backward in one pass each over the B samples instead of ~80 small
-// PyTorch ops forward and ~100 backward. Group g: means (k_g, A_g), log_std (A_g,), values (k_g,), actions
+// docstring has the formulas), forward and backward in one pass each over the B samples instead of about 220
+// small PyTorch ops and 70 autograd nodes. Group g: means (k_g, A_g), log_std (A_g,), values (k_g,), actions
 // (k_g, A_g); per sample, concatenated over the groups in order: old log-probs, advantages, returns, old
 // values (B,); per group a sample weight w_g (1 / (G k_g) per task, or 1 / B). Elementwise math in float32,
 // sums in double. Gradients follow PyTorch's rules where branches meet: max(a, b) splits ties in half, clamp
@@ -763,8 +763,9 @@ std::vector<torch::Tensor> ppo_loss_backward(const torch::Tensor& grad, const st
 // Global gradient-norm clipping and one Adam step over every parameter in one call: the same arithmetic as
 // torch.nn.utils.clip_grad_norm_ (coef = max_norm / (norm + 1e-6), at most 1) followed by PyTorch's fused CPU
 // Adam (amsgrad, weight decay and maximize off), whose state (exp_avg, exp_avg_sq, step) it reads and advances
-// in place. The two took about 0.45 + 0.8 ms per minibatch in PyTorch for NerveNet's 51 tensors of 100k floats,
-// almost all of it per-tensor overhead. Returns the norm before clipping; a non-finite norm changes nothing.
+// in place. For NerveNet's 51 tensors of 100k floats the two PyTorch calls took about 0.45 + 0.8 ms in isolation,
+// almost all of it per-tensor overhead (about 0.4 ms of a minibatch in place). Returns the norm before clipping;
+// a non-finite norm changes nothing.
 double clip_adam_step(const std::vector<torch::Tensor>& params, const std::vector<torch::Tensor>& grads,
                       const std::vector<torch::Tensor>& exp_avgs, const std::vector<torch::Tensor>& exp_avg_sqs,
                       const std::vector<torch::Tensor>& steps, double max_norm, double lr, double beta1, double beta2,

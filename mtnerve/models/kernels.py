@@ -30,6 +30,11 @@ this CPU's instruction set. ``MTNERVE_KERNELS`` (or :func:`set_kernels`) picks t
 
 Either path computes the same function (``tests/test_kernels.py`` compares values and gradients);
 inputs that are not float32 CPU tensors (CUDA, float64 for ``gradcheck``) always take PyTorch.
+
+The same extension carries two pieces of the PPO update that were mostly per-op overhead: the
+PPO loss after the policy's forward, with its gradient (:func:`ppo_loss_fused`), and gradient
+clipping with the Adam step on PyTorch's own optimizer state (:func:`clip_adam_step`); both fall
+back to PyTorch the same way, and ``tests/test_ppo.py`` holds them to it.
 """
 
 from __future__ import annotations

@@ -86,7 +86,8 @@ def ppo_loss(policy: Policy, mb: Minibatch, cfg: PPOConfig, fused: bool = True) 
 
     After the policy's forward, the loss and its gradient are one C++ call each way where the fused
     kernels are in use (:func:`mtnerve.models.kernels.ppo_loss_fused`; ``fused=False`` skips it):
-    about 80 small PyTorch ops forward and 100 backward were a fixed cost of every minibatch.
+    in PyTorch ops it is about 220 small ops and 70 autograd nodes per minibatch, forward and
+    backward, a fixed cost of every minibatch.
     Otherwise PyTorch ops: only the log densities are computed group by group (the bodies have
     different action sizes); everything after runs once on the minibatch's concatenated samples,
     each part a weighted sum with per-sample weights ``1 / (groups · k_g)``
@@ -232,8 +233,8 @@ class PPOUpdater:
     def _clip_and_step(self) -> float:
         """Clip the gradients to ``max_grad_norm`` by their global norm and take the Adam step; the
         norm before clipping. One C++ call where it applies (:func:`mtnerve.models.kernels.clip_adam_step`,
-        the same arithmetic: the two PyTorch calls cost about 1.2 ms of per-tensor overhead per
-        minibatch), else ``clip_grad_norm_`` and ``optimizer.step()``. A non-finite norm raises
+        the same arithmetic; the two PyTorch calls are mostly per-tensor overhead), else
+        ``clip_grad_norm_`` and ``optimizer.step()``. A non-finite norm raises
         :class:`NonFiniteError` before the weights change."""
         norm = kernels.clip_adam_step(self.optimizer, self.cfg.max_grad_norm) if self.fused_step else None
         if norm is None:
