@@ -82,28 +82,32 @@ def bench_sb3(steps: int, threads: int) -> float:
     return model.num_timesteps / elapsed
 
 
-def bench_vector_env(steps: int = 2000) -> tuple[float, float]:
-    """Env steps/s of 2 Walker-Hopper envs: our plain list with manual reset vs SyncVectorEnv (same-step autoreset)."""
+def bench_vector_env(steps: int = 2000) -> tuple[float, float, float]:
+    """Env steps/s of 2 Walker-Hopper envs on 1 thread: our TaskEnvs as a plain list with manual reset, as
+    one MuJoCo Batch (the rollout's default), and gymnasium's SyncVectorEnv (same-step autoreset)."""
     from mtnerve.config import EnvConfig
 
     env_cfg = EnvConfig(walkers=["Hopper"], envs_per_walker=2)
     fn = make_env_fn(env_cfg, 0)
-    plain = TaskEnvs([fn, fn])
-    plain.reset(seed=0)
     rng = np.random.default_rng(0)
     acts = rng.uniform(-1, 1, (steps, 2, 3)).astype(np.float32)
-    t = time.perf_counter()
-    for a in acts:
-        plain.step(a, 0)
-    plain_sps = 2 * steps / (time.perf_counter() - t)
+    rates = []
+    for batched in (False, True):
+        task = TaskEnvs([fn, fn], batched=batched)
+        task.reset(seed=0)
+        t = time.perf_counter()
+        for a in acts:
+            task.step(a, 0)
+        rates.append(2 * steps / (time.perf_counter() - t))
+        task.close()
     vec = gym.vector.SyncVectorEnv([fn, fn], autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
     vec.reset(seed=0)
     t = time.perf_counter()
     for a in acts:
         vec.step(a)
-    vec_sps = 2 * steps / (time.perf_counter() - t)
-    plain.close(), vec.close()
-    return plain_sps, vec_sps
+    rates.append(2 * steps / (time.perf_counter() - t))
+    vec.close()
+    return rates[0], rates[1], rates[2]
 
 
 def run_ours(cfg, flops: float) -> dict:
@@ -156,8 +160,9 @@ def main() -> int:
     print(f"config: {args.config}  model={cfg.model.kind}  bodies={cfg.env.walkers + cfg.env.xml_files}  "
           f"envs={cfg.env.num_envs}  batch={cfg.batch_steps}  epochs={cfg.ppo.epochs}  minibatch={cfg.ppo.minibatch_size}")  # fmt: skip
 
-    plain_sps, vec_sps = bench_vector_env()
-    print(f"env stepping (2 Walker-Hopper envs): plain list {plain_sps:.0f} steps/s, SyncVectorEnv {vec_sps:.0f} steps/s")
+    plain_sps, batch_sps, vec_sps = bench_vector_env()
+    print(f"env stepping (2 Walker-Hopper envs, 1 thread): plain list {plain_sps:.0f} steps/s, one MuJoCo Batch "
+          f"{batch_sps:.0f} steps/s, SyncVectorEnv {vec_sps:.0f} steps/s")  # fmt: skip
 
     mm = matmul_gflops(threads)
     mm_bf16 = matmul_gflops(threads, dtype=torch.bfloat16)
