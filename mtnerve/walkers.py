@@ -86,11 +86,26 @@ def unhealthy_rows(
 def unhealthy_check(
     rule: TerminationRule, model: mujoco.MjModel, root_body: int, pitch_qpos: int | None
 ) -> Callable[[mujoco.MjData], bool]:
-    """:func:`unhealthy_rows` for one ``MjData``: ``data → unhealthy``."""
-    rows = unhealthy_rows(rule, model, root_body, pitch_qpos)
+    """:func:`unhealthy_rows` for one ``MjData``: ``data → unhealthy``. Written out for one state
+    (with early exits) because a single env runs it every step: the row version on one state took
+    about 18 µs, an eighth of a control step. ``tests/test_envs.py`` holds the two to each other."""
+    sites = np.array([model.site(name).id for name in rule.min_site_z], dtype=np.int64)
+    site_low = np.array(list(rule.min_site_z.values()), dtype=np.float64)
+    z_low, z_high = rule.torso_z_range if rule.torso_z_range is not None else (-np.inf, np.inf)
+    max_pitch = rule.max_abs_pitch if (rule.max_abs_pitch is not None and pitch_qpos is not None) else None
+    max_state = rule.max_abs_state
 
     def unhealthy(data: mujoco.MjData) -> bool:
-        return bool(rows(data.qpos[None], data.qvel[None], data.xpos[None], data.site_xpos[None])[0])
+        qpos, qvel = data.qpos, data.qvel
+        if not (np.isfinite(qpos).all() and np.isfinite(qvel).all()):
+            return True
+        if max_state is not None and (np.abs(qpos[2:]).max(initial=0.0) >= max_state or np.abs(qvel).max() >= max_state):
+            return True
+        if not (z_low < data.xpos[root_body, 2] < z_high):
+            return True
+        if max_pitch is not None and abs(qpos[pitch_qpos]) >= max_pitch:
+            return True
+        return bool(len(sites) and np.any(data.site_xpos[sites, 2] <= site_low))
 
     return unhealthy
 

@@ -291,3 +291,32 @@ def torch_equal(a, b):
     import torch
 
     return torch.equal(a, b)
+
+
+@pytest.mark.parametrize("walker", WALKERS)
+def test_the_batched_termination_test_agrees_with_the_single_env_one(walker):
+    """unhealthy_rows (the batch's) and unhealthy_check (one env's) on the same 300 states: perturbed
+    poses and velocities around qpos0 at three scales, the second coordinate shifted down or up, and
+    some holding NaN: both verdicts occur, and the two tests give the same one for every state."""
+    from mtnerve.walkers import unhealthy_check, unhealthy_rows
+
+    env = gym.make(mtnerve.env_id(walker)).unwrapped
+    m, d = env.model, env.data
+    root, pitch = env.morphology.nodes[0].body_id, env.morphology.pitch_qpos
+    rows = unhealthy_rows(env.termination, m, root, pitch)
+    one = unhealthy_check(env.termination, m, root, pitch)
+    rng = np.random.default_rng(0)
+    states, expected = [], []
+    for i in range(300):
+        mujoco.mj_resetData(m, d)
+        d.qpos[:] = m.qpos0 + rng.normal(0, [0.05, 0.3, 1.0][i % 3], m.nq)
+        d.qpos[1] += rng.choice([0.0, -1.5, 1.0])
+        d.qvel[:] = rng.normal(0, [1.0, 10.0, 200.0][i % 3], m.nv)
+        if i % 17 == 0:
+            d.qvel[i % m.nv] = np.nan
+        mujoco.mj_forward(m, d)
+        states.append((d.qpos.copy(), d.qvel.copy(), d.xpos.copy(), d.site_xpos.copy()))
+        expected.append(one(d))
+    got = rows(*(np.stack(parts) for parts in zip(*states)))
+    assert got.tolist() == expected
+    assert 0 < sum(expected) < len(expected)

@@ -7,8 +7,9 @@ and the reward, termination, observation and reset bookkeeping runs once on ``(n
 instead of once per env in Python. ``Batch`` stores each simulation as its ``mjSTATE_INTEGRATION``
 row (warm start included) and is bit-identical to a loop of ``mj_step`` over one ``MjData`` per
 simulation at any thread count (its documentation; ``tests/test_envs.py`` checks the whole env step
-against the envs themselves). With 8 envs of each of the five walkers, a control step's physics took
-3.9–5.9 ms on 2 Batch threads against 6.2–8.0 ms for ``mj_step`` in a loop (``tools/bench_envs.py``).
+against the envs themselves). With 8 envs of each of the five walkers on 2 threads, the rollout's env
+stepping ran at 13163 env steps/s against 10441 for the same envs one by one on 2 Python threads
+(``tools/bench_envs.py``'s stepping line).
 
 The envs themselves are kept: they hold each simulation's model (``mass_scale`` and
 ``strength_scale`` edits included), task constants and reset-noise generator, which the batch uses

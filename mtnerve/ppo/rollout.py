@@ -2,10 +2,10 @@
 
 Each body's environments are one batch of MuJoCo simulations (:class:`TaskEnvs` over a
 :class:`~mtnerve.envs.batched.WalkerBatch`; a plain list stepped in a loop where an env cannot
-batch), reset by hand, rather than a ``gymnasium.vector.SyncVectorEnv``: the environments have different observation
-shapes across bodies anyway, manual reset keeps the final observation of a truncated episode in
-hand for bootstrapping without autoreset bookkeeping, and it skips the vector env's per-step info
-merging (``tools/bench_training.py`` measures both).
+batch), reset by hand, rather than a ``gymnasium.vector.SyncVectorEnv``: the environments have
+different observation shapes across bodies anyway, manual reset keeps the final observation of a
+truncated episode in hand for bootstrapping without autoreset bookkeeping, and it skips the vector
+env's per-step info merging (``tools/bench_training.py`` measures all three).
 """
 
 from __future__ import annotations
