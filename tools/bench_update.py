@@ -15,10 +15,11 @@ On one fixed batch of random observations (2048 samples per body, the config's m
 - minibatches of 2 samples per body (10 per update, so the per-update checks hardly count): the
   update's fixed cost per minibatch (Python, dispatch, the per-call floor of every matmul), which the
   real minibatch pays on top of its arithmetic;
-- one bf16 minibatch as it is against two earlier variants, alternating every 5 minibatches: every
+- one bf16 minibatch as it is against four earlier variants, alternating every 5 minibatches: every
   other matmul of the update also through oneDNN's bf16 path (``torch.set_float32_matmul_precision
-  ("medium")``, what ``train.precision=bfloat16`` used to set), and the step's weight-gradient
-  products on ``torch.mm`` instead of MKL's bf16 GEMM;
+  ("medium")``, what ``train.precision=bfloat16`` used to set), the step's weight-gradient
+  products on ``torch.mm`` instead of MKL's bf16 GEMM, the PPO loss in PyTorch ops, and clipping +
+  Adam in PyTorch;
 - single products (1 thread): small float32 matmuls in float32 and through oneDNN's bf16 path, and
   the joint type's bf16 weight-gradient product on MKL and on ``torch.mm``;
 - the shares of one epoch's CPU time in matmuls, in the fused step's kernels and in everything else,
@@ -84,19 +85,24 @@ def loss_only(policy, batches: list[TaskBatch], cfg, fused: bool = True) -> call
 
 
 def bf16_variants_ab(updater: PPOUpdater, one: list[TaskBatch], rounds: int) -> dict[str, float]:
-    """One PPO minibatch (``one`` holds exactly one) under ``train.precision=bfloat16`` as it is and in two
+    """One PPO minibatch (``one`` holds exactly one) under ``train.precision=bfloat16`` as it is and in
     earlier variants: every other matmul also through oneDNN's bf16 path (float32 matmul precision
-    "medium", the previous scope of the setting), and the weight-gradient products on ``torch.mm``
-    instead of MKL's bf16 GEMM. The variants alternate every 5 minibatches for ``rounds`` rounds, so
-    the machine's drift hits all; → median ms per minibatch of each."""
+    "medium", the previous scope of the setting), the weight-gradient products on ``torch.mm``
+    instead of MKL's bf16 GEMM, the PPO loss in PyTorch ops instead of its C++ node, and clipping +
+    Adam through ``clip_grad_norm_`` and ``torch.optim.Adam`` instead of one C++ call. The variants
+    alternate every 5 minibatches for ``rounds`` rounds, so the machine's drift hits all; -> median
+    ms per minibatch of each."""
     ext = kernels.extension()
     before = torch.get_float32_matmul_precision()
 
     def setup(name: str) -> None:
         torch.set_float32_matmul_precision("medium" if name.startswith("every") else before)
         ext.set_mkl_weight_grad(not name.startswith("weight"))
+        updater.fused_loss = not name.startswith("PPO loss")
+        updater.fused_step = not name.startswith("clipping")
 
-    names = ["as is", "every matmul via oneDNN bf16", "weight grads on torch.mm"]
+    names = ["as is", "every matmul via oneDNN bf16", "weight grads on torch.mm", "PPO loss in PyTorch ops",
+             "clipping + Adam in PyTorch"]  # fmt: skip
     times: dict[str, list[float]] = {n: [] for n in names}
     try:
         with matmul_precision("bfloat16"):
@@ -108,6 +114,7 @@ def bf16_variants_ab(updater: PPOUpdater, one: list[TaskBatch], rounds: int) -> 
     finally:
         torch.set_float32_matmul_precision(before)
         ext.set_mkl_weight_grad(True)
+        updater.fused_loss = updater.fused_step = True
     return {n: statistics.median(v) for n, v in times.items()}
 
 

@@ -168,6 +168,7 @@ class PPOUpdater:
         self.optimizer = make_adam(self.params, cfg.lr, cfg.adam_eps)
         self.lr = cfg.lr  # the current base lr (changed by the schedule)
         self.fused_step = True  # clipping + Adam in one C++ call where it applies (False: PyTorch's)
+        self.fused_loss = True  # the loss in one C++ call where it applies (False: PyTorch ops)
 
     # ------------------------------------------------------------------ learning rate
     def start_iteration(self, progress: float) -> float:
@@ -200,7 +201,7 @@ class PPOUpdater:
             epoch_kl, epoch_mbs = 0.0, 0
             for idx in minibatch_indices(sizes.tolist(), cfg.minibatch_size):
                 mb = make_minibatch(batches, idx, offsets)
-                loss, parts = ppo_loss(self.policy, mb, cfg)
+                loss, parts = ppo_loss(self.policy, mb, cfg, fused=self.fused_loss)
                 if not torch.isfinite(loss):
                     raise NonFiniteError(
                         f"PPO loss is {loss.item()} (policy {parts['policy_loss'].item()}, value {parts['value_loss'].item()}); "
