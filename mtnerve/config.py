@@ -114,7 +114,8 @@ class TrainConfig:
         TreeNet; forward and backward) in the PPO update with bfloat16 matmuls and float32
         accumulation; states, weights and Adam stay float32, and everything else (input, output and
         value networks, other network variants, the MLP baselines, the rollout) exact float32 (see
-        mtnerve/precision.py). Pays on CPUs with AMX / AVX512-BF16; elsewhere it changes nothing.
+        mtnerve/precision.py). Pays on CPUs with AMX / AVX512-BF16; on other AVX-512 CPUs it runs
+        emulated and slower (the run warns), and without AVX-512 it changes nothing.
     """
 
     total_steps: int = 1_000_000

@@ -2,7 +2,11 @@
 
 ``train.precision=bfloat16`` runs the message and GRU projections of the default NerveNet / TreeNet
 propagation steps (one-Linear messages, mean/sum aggregation, GRU; forward and backward) in bfloat16
-with float32 accumulation, on CPUs with bf16 units (AMX / AVX512-BF16); elsewhere it changes nothing.
+with float32 accumulation, on CPUs where oneDNN runs bfloat16 (:func:`bf16_units`); elsewhere it changes
+nothing. It pays only where the CPU has bf16 arithmetic of its own (AMX or AVX512-BF16,
+:func:`bf16_native`): an AVX-512 CPU without them (Skylake / Cascade Lake) runs the same path emulated,
+and there one update epoch took 5.06 s against 2.79 s in float32 (``tools/bench_update.py``,
+``bf16_update_speedup=0.55``); :func:`bf16_warning` says so at the start of such a run.
 On the fused C++ step the step's tables are bf16 (:mod:`mtnerve.models.kernels`); on its PyTorch-ops
 path the steps run under ``torch.autocast("cpu", torch.bfloat16)``. Node states, weights, gradients
 and Adam stay float32.
@@ -39,6 +43,32 @@ def bf16_units() -> bool:
         except (AttributeError, RuntimeError):
             _BF16_UNITS = False
     return _BF16_UNITS
+
+
+def bf16_native() -> bool:
+    """Whether the CPU has bfloat16 arithmetic of its own (AMX-BF16 or AVX512-BF16, from Linux's CPU flags;
+    ``False`` where they cannot be read). oneDNN also runs bf16 on plain AVX-512, emulated and slower."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("flags"):
+                    return bool({"amx_bf16", "avx512_bf16"} & set(line.split()))
+    except OSError:
+        pass
+    return False
+
+
+def bf16_warning(precision: str) -> str | None:
+    """A warning for a run asking for ``precision`` where it cannot pay (``None`` where it can)."""
+    if precision != "bfloat16":
+        return None
+    if not bf16_units():
+        return "train.precision=bfloat16: this CPU cannot run bfloat16 matmuls; the run is exact float32"
+    if not bf16_native():
+        return ("train.precision=bfloat16: this CPU has no bfloat16 arithmetic of its own (AMX / AVX512-BF16), "
+                "so the update's bf16 matmuls run emulated and slower than float32; train.precision=float32 "
+                "is faster here")
+    return None
 
 
 def bf16_active() -> bool:

@@ -40,7 +40,7 @@ from mtnerve.checkpoint import (
 )
 from mtnerve.config import Config, load_config, save_config
 from mtnerve.models import build_model
-from mtnerve.precision import matmul_precision
+from mtnerve.precision import bf16_warning, matmul_precision
 from mtnerve.ppo.buffer import RolloutBuffer
 from mtnerve.ppo.gae import compute_gae
 from mtnerve.ppo.normalizer import ObsNormalizer, RewardScaler
@@ -150,6 +150,9 @@ def train(
     random.seed(cfg.train.seed)
     np.random.seed(cfg.train.seed)
     torch.manual_seed(cfg.train.seed)
+
+    if (warning := bf16_warning(cfg.train.precision)) is not None:
+        print(f"mtnerve: {warning}", file=sys.stderr)
 
     # --- bodies, policy, optimiser, normalisers
     names = task_names(cfg.env)

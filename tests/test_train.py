@@ -16,6 +16,7 @@ from mtnerve import cli
 from mtnerve.checkpoint import latest_checkpoint, list_checkpoints, load_checkpoint
 from mtnerve.config import load_config, save_config
 from mtnerve.ppo.ppo import NonFiniteError, PPOUpdater
+from mtnerve import precision
 from mtnerve.precision import bf16_units
 from mtnerve.train import TrainingError, resume_config, train
 from helpers import tiny_config
@@ -211,3 +212,16 @@ def test_bfloat16_precision_changes_only_the_update_and_leaves_the_process_setti
     assert low["policy_loss"] == pytest.approx(exact["policy_loss"], rel=0.05, abs=1e-3)
     if bf16_units():  # the propagation (policy) ran in bf16; the per-task value MLPs stay float32
         assert low["policy_loss"] != exact["policy_loss"]
+
+
+@pytest.mark.parametrize("native", [True, False])
+def test_a_bfloat16_run_warns_exactly_where_the_cpu_has_no_bf16_arithmetic(tmp_path, capsys, monkeypatch, native):
+    # The CPU's flags are a hardware fact; both answers are forced here so that both branches run on any CPU.
+    monkeypatch.setattr(precision, "bf16_units", lambda: True)
+    monkeypatch.setattr(precision, "bf16_native", lambda: native)
+    train(tiny_config("train.precision=bfloat16"), tmp_path / "bf16", max_iterations=1)
+    low = capsys.readouterr().err
+    train(tiny_config(), tmp_path / "fp32", max_iterations=1)
+    exact = capsys.readouterr().err
+    assert ("emulated and slower than float32" in low) is not native
+    assert "bfloat16" not in exact

@@ -4,7 +4,8 @@ Both run for the same number of env steps with the same torch thread count, roll
 counted. Prints our time breakdown (env step, policy forward, PPO update), the update's achieved
 GFLOP/s beside the machine's 1024×1024 fp32 matmul rate, a plain-list vs SyncVectorEnv stepping
 comparison, the ceiling this machine puts on our rate (env stepping as measured plus every matmul
-at the peak bf16 rate, all else free), and as the last line ``sps_ratio_vs_sb3=<ours/theirs>``.
+at the machine's faster matmul rate, fp32 or bf16, all else free), how much faster the update would
+have to run for a ratio of 1, and as the last line ``sps_ratio_vs_sb3=<ours/theirs>``.
 
     python tools/bench_training.py [--config configs/nervenet_multitask.yaml] [--steps 20480] [--threads 1]
                                    [--repeats 3] [key=value ...]
@@ -196,13 +197,19 @@ def main() -> int:
           f"{g:.1f} GFLOP/s achieved vs a 1024x1024 matmul at {mm:.1f} GFLOP/s fp32 ({g / mm:.0%}), "
           f"{mm_bf16:.1f} GFLOP/s bf16 ({g / mm_bf16:.0%})")  # fmt: skip
     # The best this machine could do: env stepping as measured, and the arithmetic of the rollout
-    # forward (one pass per step) and of the update (3 passes per sample per epoch) at the peak bf16
-    # matmul rate, with every elementwise op, gather and scatter free.
+    # forward (one pass per step) and of the update (3 passes per sample per epoch) at the machine's
+    # faster matmul rate (bf16 where the CPU has bf16 units; on other AVX-512 CPUs bf16 is emulated
+    # and the fp32 rate is the faster), with every elementwise op, gather and scatter free.
     n = ours["steps"]
-    floor_s = env_s + (n + 3 * ours["update_samples"]) * flops / (mm_bf16 * 1e9)
-    print(f"  ceiling: env step as measured + all matmul arithmetic at the bf16 peak ({mm_bf16:.0f} GFLOP/s), "
+    peak, peak_name = max((mm, "fp32"), (mm_bf16, "bf16"))
+    floor_s = env_s + (n + 3 * ours["update_samples"]) * flops / (peak * 1e9)
+    print(f"  ceiling: env step as measured + all matmul arithmetic at the {peak_name} peak ({peak:.0f} GFLOP/s), "
           f"everything else free: {n / floor_s:.0f} steps/s, ratio <= {n / floor_s / theirs:.2f}; the update alone "
           f"would have to run {upd_s / max(floor_s - env_s, 1e-9):.1f}x faster than now")  # fmt: skip
+    # What a ratio of 1 asks of the update, with env stepping, the rollout forward and the rest as measured.
+    left = n / theirs - (wall - upd_s)
+    need = f"{upd_s / left:.2f}x faster than now" if left > 0 else "to take no time at all, and more"
+    print(f"  for ratio 1, with the rest as measured, the update would have to run {need}")
     print(f"median pair, sb3   (PPO MlpPolicy, Walker2d-v5, 8 envs, n_steps 256, 10 epochs, batch 64): {theirs:.0f} steps/s")
     print(f"sps_ratio_vs_sb3={ratio:.2f}")
     return 0

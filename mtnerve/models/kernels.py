@@ -115,7 +115,11 @@ def extension():
                 sources=[str(_SOURCE)],
                 # -ffast-math lets GCC call glibc's vector expf/tanhf. The kernels test no value for NaN or inf,
                 # so a non-finite input still gives a non-finite output (tests/test_kernels.py checks it).
-                extra_cflags=["-O3", "-march=native", "-ffast-math", "-fopenmp"],
+                # -mprefer-vector-width=512: on AVX-512 CPUs GCC otherwise vectorizes 8 wide and calls glibc's
+                # AVX2 tanhf/expf, which took 2.3 / 1.3 ns per value against 0.7 / 0.7 at 16 wide on a Cascade
+                # Lake-class CPU; the GRU forward kernel ran 25-35% faster and a float32 minibatch 72.1 → 68.7 ms
+                # (ad hoc A/B of the two builds in one process). Without AVX-512 the flag changes nothing.
+                extra_cflags=["-O3", "-march=native", "-mprefer-vector-width=512", "-ffast-math", "-fopenmp"],
                 extra_ldflags=["-fopenmp"],
                 verbose=False,
             )
