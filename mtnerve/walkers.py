@@ -7,6 +7,8 @@ of dm_control's ``suite/walker.py`` beside ``walker.xml``.
 
 from __future__ import annotations
 
+import math
+
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -86,26 +88,31 @@ def unhealthy_rows(
 def unhealthy_check(
     rule: TerminationRule, model: mujoco.MjModel, root_body: int, pitch_qpos: int | None
 ) -> Callable[[mujoco.MjData], bool]:
-    """:func:`unhealthy_rows` for one ``MjData``: ``data → unhealthy``. Written out for one state
-    (with early exits) because a single env runs it every step: the row version on one state took
-    about 18 µs, an eighth of a control step. ``tests/test_envs.py`` holds the two to each other."""
-    sites = np.array([model.site(name).id for name in rule.min_site_z], dtype=np.int64)
-    site_low = np.array(list(rule.min_site_z.values()), dtype=np.float64)
-    z_low, z_high = rule.torso_z_range if rule.torso_z_range is not None else (-np.inf, np.inf)
+    """:func:`unhealthy_rows` for one ``MjData``: ``data → unhealthy``. Written out for one state, on
+    Python floats with early exits, because a single env runs it every step: the row version on one
+    state took about 18 µs (an eighth of a control step on the AMX dev machine), and the same test in
+    numpy calls on one state 31 µs on the Cascade Lake-class one, against about 4 µs for this.
+    ``tests/test_envs.py`` holds the two to each other."""
+    site_pairs = [(model.site(name).id, low) for name, low in rule.min_site_z.items()]
+    z_low, z_high = rule.torso_z_range if rule.torso_z_range is not None else (-math.inf, math.inf)
     max_pitch = rule.max_abs_pitch if (rule.max_abs_pitch is not None and pitch_qpos is not None) else None
     max_state = rule.max_abs_state
+    isfinite = math.isfinite
 
     def unhealthy(data: mujoco.MjData) -> bool:
-        qpos, qvel = data.qpos, data.qvel
-        if not (np.isfinite(qpos).all() and np.isfinite(qvel).all()):
+        qpos, qvel = data.qpos.tolist(), data.qvel.tolist()
+        if not (all(map(isfinite, qpos)) and all(map(isfinite, qvel))):
             return True
-        if max_state is not None and (np.abs(qpos[2:]).max(initial=0.0) >= max_state or np.abs(qvel).max() >= max_state):
+        if max_state is not None and max(map(abs, qpos[2:] + qvel), default=0.0) >= max_state:
             return True
-        if not (z_low < data.xpos[root_body, 2] < z_high):
+        if not (z_low < float(data.xpos[root_body, 2]) < z_high):
             return True
         if max_pitch is not None and abs(qpos[pitch_qpos]) >= max_pitch:
             return True
-        return bool(len(sites) and np.any(data.site_xpos[sites, 2] <= site_low))
+        if site_pairs:
+            z = data.site_xpos[:, 2].tolist()
+            return any(z[i] <= low for i, low in site_pairs)
+        return False
 
     return unhealthy
 

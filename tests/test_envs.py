@@ -296,8 +296,8 @@ def torch_equal(a, b):
 @pytest.mark.parametrize("walker", WALKERS)
 def test_the_batched_termination_test_agrees_with_the_single_env_one(walker):
     """unhealthy_rows (the batch's) and unhealthy_check (one env's) on the same 300 states: perturbed
-    poses and velocities around qpos0 at three scales, the second coordinate shifted down or up, and
-    some holding NaN: both verdicts occur, and the two tests give the same one for every state."""
+    poses and velocities around qpos0 at three scales, the second coordinate shifted down or up, some
+    holding NaN and some a joint angle beyond Hopper's state bound: both verdicts occur, and the two tests give the same one for every state."""
     from mtnerve.walkers import unhealthy_check, unhealthy_rows
 
     env = gym.make(mtnerve.env_id(walker)).unwrapped
@@ -314,6 +314,8 @@ def test_the_batched_termination_test_agrees_with_the_single_env_one(walker):
         d.qvel[:] = rng.normal(0, [1.0, 10.0, 200.0][i % 3], m.nv)
         if i % 17 == 0:
             d.qvel[i % m.nv] = np.nan
+        if i % 23 == 0:  # a joint far out: Hopper's bound on |qpos[2:]| must trip, not only its qvel bound
+            d.qpos[3 + i % (m.nq - 3)] = 150.0
         mujoco.mj_forward(m, d)
         states.append((d.qpos.copy(), d.qvel.copy(), d.xpos.copy(), d.site_xpos.copy()))
         expected.append(one(d))

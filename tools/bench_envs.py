@@ -3,7 +3,10 @@
 Both run in this one process, interleaved over several rounds (the machine is shared and noisy, so
 the ratio is the figure to trust, not the absolute rate). The environment is the registered one from
 ``gym.make`` (with its TimeLimit wrapper), stepped with pre-drawn random actions and reset on episode
-end; raw is ``frame_skip`` calls of ``mj_step`` per control step with the same actions.
+end; raw is ``frame_skip`` calls of ``mj_step`` per control step with the same actions, reset at the
+same steps to the same states by raw MuJoCo calls, so both step the same trajectory and the ratio is
+the env's own overhead. Raw without the resets (the baseline of earlier stops, whose body falls once
+and lies on the floor) is printed beside it; the two came out within the noise of each other.
 
 Also times gymnasium's ``Walker2d-v5`` the same way (the env on SB3's side of ``bench_training.py``),
 so the per-step cost of the two sides' simulators can be compared, and the rollout's env stepping
@@ -37,10 +40,34 @@ def env_rate(env: gym.Env, actions: np.ndarray) -> float:
     return len(actions) / (time.perf_counter() - t0)
 
 
-def raw_rate(model: mujoco.MjModel, data: mujoco.MjData, actions: np.ndarray, frame_skip: int) -> float:
+def reset_schedule(env: gym.Env, actions: np.ndarray) -> list[tuple[int, np.ndarray, np.ndarray]]:
+    """The resets of :func:`env_rate`'s episode run (deterministic from ``seed=0``): ``(control steps
+    before it, qpos, qvel)`` for the first state and every reset after an episode ended."""
+    inner = env.unwrapped
+    env.reset(seed=0)
+    out = [(0, inner.data.qpos.copy(), inner.data.qvel.copy())]
+    for i, a in enumerate(actions):
+        _, _, terminated, truncated, _ = env.step(a)
+        if terminated or truncated:
+            env.reset()
+            out.append((i + 1, inner.data.qpos.copy(), inner.data.qvel.copy()))
+    return out
+
+
+def raw_rate(model: mujoco.MjModel, data: mujoco.MjData, actions: np.ndarray, frame_skip: int,
+             resets: list[tuple[int, np.ndarray, np.ndarray]] | None = None) -> float:
+    """``frame_skip`` raw ``mj_step`` calls per action. With ``resets`` (from :func:`reset_schedule`) the
+    state is put back at the same steps to the same states, as raw MuJoCo calls (``mj_resetData``,
+    ``qpos``/``qvel``, ``mj_forward``): the physics of the env's own trajectory, which it repeats
+    exactly (the same final ``qpos``, checked ad hoc for Hopper over 3000 steps and 136 episodes)."""
+    at = {i: (q, v) for i, q, v in resets} if resets is not None else {}
     mujoco.mj_resetData(model, data)
     t0 = time.perf_counter()
-    for a in actions:
+    for i, a in enumerate(actions):
+        if i in at:
+            mujoco.mj_resetData(model, data)
+            data.qpos[:], data.qvel[:] = at[i]
+            mujoco.mj_forward(model, data)
         data.ctrl[:] = a
         for _ in range(frame_skip):
             mujoco.mj_step(model, data)
@@ -96,25 +123,29 @@ def main() -> None:
         model = mujoco.MjModel.from_xml_path(str(mtnerve.WALKER_SPECS[walker].xml_path))
         data = mujoco.MjData(model)
         actions = np.random.default_rng(0).uniform(-1, 1, (args.steps, inner.action_space.shape[0])).astype(np.float32)
+        resets = reset_schedule(env, actions)
         env_rate(env, actions[:200])  # warm-up
-        envs, raws = [], []
+        envs, raws, lying = [], [], []
         for _ in range(args.rounds):
             envs.append(env_rate(env, actions))
-            raws.append(raw_rate(model, data, actions, inner.frame_skip))
-        e, r = statistics.median(envs), statistics.median(raws)
-        rows.append((walker, e, r, e / r))
+            raws.append(raw_rate(model, data, actions, inner.frame_skip, resets))
+            lying.append(raw_rate(model, data, actions, inner.frame_skip))
+        e, r, r0 = statistics.median(envs), statistics.median(raws), statistics.median(lying)
+        rows.append((walker, e, r, e / r, r0, len(resets) - 1))
         env.close()
 
-    print(f"{'walker':<14}{'env steps/s':>14}{'raw steps/s':>14}{'env/raw':>10}")
-    for walker, e, r, ratio in rows:
-        print(f"{walker:<14}{e:>14.0f}{r:>14.0f}{ratio:>10.2f}")
-    print("(raw = mj_step calls per second / frame skip 4, same model, same actions, one process)")
+    print(f"{'walker':<14}{'env steps/s':>14}{'raw steps/s':>14}{'env/raw':>10}{'episodes':>10}"
+          f"{'raw, no resets':>16}{'env/that':>10}")  # fmt: skip
+    for walker, e, r, ratio, r0, episodes in rows:
+        print(f"{walker:<14}{e:>14.0f}{r:>14.0f}{ratio:>10.2f}{episodes:>10d}{r0:>16.0f}{e / r0:>10.2f}")
+    print("(raw = mj_step calls per second / frame skip 4: same model, same actions, one process, reset at the env's "
+          "steps to the env's states; 'no resets': the body falls once and lies there)")
     ref = gym.make("Walker2d-v5")
     actions = np.random.default_rng(0).uniform(-1, 1, (args.steps, ref.action_space.shape[0])).astype(np.float32)
     env_rate(ref, actions[:200])  # warm-up
     ref_rate = statistics.median(env_rate(ref, actions) for _ in range(args.rounds))
     ref.close()
-    per_step = "  ".join(f"{walker} {1e6 / e:.0f}" for walker, e, _, _ in rows)
+    per_step = "  ".join(f"{walker} {1e6 / e:.0f}" for walker, e, *_ in rows)
     print(f"µs per control step: {per_step}  |  gymnasium Walker2d-v5 (SB3's side of bench_training) {1e6 / ref_rate:.0f}")
     rates = stepper_rates(max(args.steps // 10, 50), args.rounds)
     base = rates["list, 1 thread"]
