@@ -8,7 +8,6 @@ of dm_control's ``suite/walker.py`` beside ``walker.xml``.
 from __future__ import annotations
 
 import math
-
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -91,7 +90,7 @@ def unhealthy_check(
     """:func:`unhealthy_rows` for one ``MjData``: ``data → unhealthy``. Written out for one state, on
     Python floats with early exits, because a single env runs it every step: the row version on one
     state took about 18 µs (an eighth of a control step on the AMX dev machine), and the same test in
-    numpy calls on one state 31 µs on the Cascade Lake-class one, against about 4 µs for this.
+    numpy calls 31.5 µs on the Cascade Lake-class one, against 7.5 µs for this (``env.is_healthy()``).
     ``tests/test_envs.py`` holds the two to each other."""
     site_pairs = [(model.site(name).id, low) for name, low in rule.min_site_z.items()]
     z_low, z_high = rule.torso_z_range if rule.torso_z_range is not None else (-math.inf, math.inf)

@@ -297,7 +297,8 @@ def torch_equal(a, b):
 def test_the_batched_termination_test_agrees_with_the_single_env_one(walker):
     """unhealthy_rows (the batch's) and unhealthy_check (one env's) on the same 300 states: perturbed
     poses and velocities around qpos0 at three scales, the second coordinate shifted down or up, some
-    holding NaN and some a joint angle beyond Hopper's state bound: both verdicts occur, and the two tests give the same one for every state."""
+    holding NaN and some a joint angle beyond Hopper's state bound: both verdicts occur, and the two
+    tests give the same one for every state."""
     from mtnerve.walkers import unhealthy_check, unhealthy_rows
 
     env = gym.make(mtnerve.env_id(walker)).unwrapped

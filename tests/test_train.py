@@ -12,11 +12,10 @@ import pytest
 import torch
 import yaml
 
-from mtnerve import cli
+from mtnerve import cli, precision
 from mtnerve.checkpoint import latest_checkpoint, list_checkpoints, load_checkpoint
 from mtnerve.config import load_config, save_config
 from mtnerve.ppo.ppo import NonFiniteError, PPOUpdater
-from mtnerve import precision
 from mtnerve.precision import bf16_units
 from mtnerve.train import TrainingError, resume_config, train
 from helpers import tiny_config
