@@ -26,6 +26,8 @@ from __future__ import annotations
 
 from collections.abc import Iterator
 from contextlib import contextmanager
+from functools import cache
+from pathlib import Path
 
 import torch
 
@@ -45,17 +47,23 @@ def bf16_units() -> bool:
     return _BF16_UNITS
 
 
+@cache
+def cpu_flags_line() -> str:
+    """The first line of ``/proc/cpuinfo`` listing the CPU's instruction-set flags (``flags`` on x86,
+    ``Features`` on Arm), or ``""`` where it cannot be read. Read once per process."""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith(("flags", "Features")):
+                return line
+    except OSError:
+        pass
+    return ""
+
+
 def bf16_native() -> bool:
     """Whether the CPU has bfloat16 arithmetic of its own (AMX-BF16 or AVX512-BF16, from Linux's CPU flags;
     ``False`` where they cannot be read). oneDNN also runs bf16 on plain AVX-512, emulated and slower."""
-    try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                if line.startswith("flags"):
-                    return bool({"amx_bf16", "avx512_bf16"} & set(line.split()))
-    except OSError:
-        pass
-    return False
+    return bool({"amx_bf16", "avx512_bf16"} & set(cpu_flags_line().split()))
 
 
 def bf16_warning(precision: str) -> str | None:

@@ -55,7 +55,7 @@ import torch
 from torch import Tensor
 from torch.autograd.function import once_differentiable
 
-from mtnerve.precision import bf16_active, propagation_autocast
+from mtnerve.precision import bf16_active, cpu_flags_line, propagation_autocast
 
 MODES = ("auto", "cpp", "torch")
 _SOURCE = Path(__file__).with_name("kernels.cpp")
@@ -84,17 +84,9 @@ def kernels_mode() -> str:
 
 def _cpu_tag() -> str:
     """A short hash of this CPU's instruction-set flags: a ``-march=native`` build is only reused on a like CPU."""
-    flags = ""
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith(("flags", "Features")):
-                flags = line
-                break
-    except OSError:
-        pass
     import platform
 
-    return hashlib.sha1(f"{platform.machine()} {flags}".encode()).hexdigest()[:10]
+    return hashlib.sha1(f"{platform.machine()} {cpu_flags_line()}".encode()).hexdigest()[:10]
 
 
 def extension():
