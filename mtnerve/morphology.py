@@ -117,7 +117,7 @@ class Morphology:
 
     # ------------------------------------------------------------------ construction
     @classmethod
-    def from_xml(cls, path: str | Path, *, body_nodes: bool = False, name: str | None = None) -> "Morphology":
+    def from_xml(cls, path: str | Path, *, body_nodes: bool = False, name: str | None = None) -> Morphology:
         """Read any MJCF file. Raises :class:`MorphologyError` naming the file on any problem."""
         path = Path(path)
         return cls.from_model(compile_mjcf(path), name=name or path.stem, source=str(path), body_nodes=body_nodes)
@@ -125,7 +125,7 @@ class Morphology:
     @classmethod
     def from_model(
         cls, model: mujoco.MjModel, *, name: str = "body", source: str = "<MjModel>", body_nodes: bool = False
-    ) -> "Morphology":
+    ) -> Morphology:
         """Read a compiled model. See the module docstring for the graph this builds."""
 
         def fail(reason: str) -> MorphologyError:

@@ -40,12 +40,12 @@ from mtnerve.checkpoint import (
 )
 from mtnerve.config import Config, load_config, save_config
 from mtnerve.models import build_model
-from mtnerve.precision import bf16_warning, matmul_precision
 from mtnerve.ppo.buffer import RolloutBuffer
 from mtnerve.ppo.gae import compute_gae
 from mtnerve.ppo.normalizer import ObsNormalizer, RewardScaler
 from mtnerve.ppo.ppo import NonFiniteError, PPOUpdater
 from mtnerve.ppo.rollout import EnvStepper, TaskEnvs, collect_rollout, make_env_fn, task_names
+from mtnerve.precision import bf16_warning, matmul_precision
 
 EPISODE_WINDOW = 10  # per-walker returns are the mean of the last this-many finished episodes
 

@@ -1,8 +1,15 @@
-"""Suite-wide settings: one torch thread (the tests' networks are tiny, and several intra-op threads
-stall badly on a busy 2-core machine), restored after the session."""
+"""Suite-wide settings: headless rendering and no wandb unless the caller set them (so a test file also
+runs alone under plain ``pytest``: conftest is imported before MuJoCo is), and one torch thread (the
+tests' networks are tiny, and several intra-op threads stall badly on a busy 2-core machine), restored
+after the session."""
 
-import pytest
-import torch
+import os
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+os.environ.setdefault("WANDB_MODE", "disabled")
+
+import pytest  # noqa: E402
+import torch  # noqa: E402
 
 
 @pytest.fixture(autouse=True, scope="session")

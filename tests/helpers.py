@@ -1,13 +1,20 @@
-"""Building blocks shared by the tests: tiny training configs that run in about a second, and a hostile checkpoint."""
+"""Building blocks shared by the tests: tiny training configs that run in about a second, a hostile checkpoint,
+and the marker of tests that need MuJoCo's batch of simulations."""
 
 from __future__ import annotations
 
 import os
 from pathlib import Path
 
+import mujoco
+import pytest
 import torch
 
 from mtnerve.config import Config, config_from_dict
+from mtnerve.envs.batched import Batch
+
+# mujoco.batch came with MuJoCo 4; on MuJoCo 3 the rollout steps its envs one by one (same numbers).
+needs_batch = pytest.mark.skipif(Batch is None, reason=f"mujoco {mujoco.__version__} has no mujoco.batch (MuJoCo 4 has)")
 
 
 def tiny_config(*overrides: str, kind: str = "nervenet", total_steps: int = 512) -> Config:

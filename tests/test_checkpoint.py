@@ -3,6 +3,8 @@
 
 import pytest
 import torch
+from helpers import RunsCode
+from helpers import tiny_config as _tiny_config
 
 from mtnerve.checkpoint import (
     FORMAT,
@@ -17,7 +19,6 @@ from mtnerve.checkpoint import (
 from mtnerve.models import build_model
 from mtnerve.ppo.rollout import task_morphologies
 from mtnerve.train import train
-from helpers import RunsCode, tiny_config as _tiny_config
 
 
 def tiny_config(*overrides: str, kind: str = "nervenet"):

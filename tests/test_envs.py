@@ -9,6 +9,7 @@ import mujoco
 import numpy as np
 import pytest
 from gymnasium.utils.env_checker import check_env
+from helpers import needs_batch
 
 import mtnerve
 from mtnerve import WALKER_SPECS, WALKERS, MorphologyError, WalkerEnv
@@ -198,6 +199,7 @@ def _same_step(a, b):
     assert a[5] == b[5]  # the finished episodes: task, return, length, distance
 
 
+@needs_batch
 @pytest.mark.parametrize("walker", WALKERS)
 def test_a_batch_of_envs_steps_exactly_as_the_envs_one_by_one(walker):
     """One WalkerBatch on 2 MuJoCo threads against the same envs stepped one at a time: the same
@@ -219,6 +221,7 @@ def test_a_batch_of_envs_steps_exactly_as_the_envs_one_by_one(walker):
         assert (x["x_start"], x["elapsed"]) == (y["x_start"], y["elapsed"])
 
 
+@needs_batch
 def test_batched_envs_terminate_as_the_envs_do():
     """Random actions topple HalfHumanoid and Hopper within 120 steps: the batch's vectorized
     termination test fires at the same steps as each env's own."""
@@ -235,6 +238,7 @@ def test_batched_envs_terminate_as_the_envs_do():
         assert terminations > 0
 
 
+@needs_batch
 def test_a_saved_batch_state_resumes_in_either_kind_of_task_envs():
     """A state saved from a batch loads into the one-by-one envs and into a fresh batch, and all
     three continue identically: checkpoints do not depend on how the envs were stepped."""
@@ -255,6 +259,7 @@ def test_a_saved_batch_state_resumes_in_either_kind_of_task_envs():
             _same_step(ref, other.step(actions, 0))
 
 
+@needs_batch
 def test_a_batch_runs_each_env_on_its_own_model():
     """Envs built with mass and strength scales step on their edited models in the batch."""
     one = _task_envs("Horse", False, mass_scale=1.3, strength_scale=0.7)
@@ -268,6 +273,7 @@ def test_a_batch_runs_each_env_on_its_own_model():
     assert not np.array_equal(a[0], c[0])
 
 
+@needs_batch
 def test_envs_that_cannot_batch_are_stepped_one_by_one_or_refused():
     from mtnerve.envs.batched import WalkerBatch
     from mtnerve.ppo.rollout import TaskEnvs

@@ -9,13 +9,13 @@ from pathlib import Path
 import gymnasium
 import gymnasium as gym
 import pytest
+from helpers import one_env_config, write_hostile_checkpoint
 
 import mtnerve  # noqa: F401
 from mtnerve import cli
 from mtnerve.evaluate import EvalError, add_eval_arguments, evaluate, make_eval_env, run_eval
 from mtnerve.inference import load_policy
 from mtnerve.train import train
-from helpers import one_env_config, write_hostile_checkpoint
 
 REPO = Path(__file__).resolve().parent.parent
 ASSETS = Path(gymnasium.__file__).parent / "envs/mujoco/assets"

@@ -6,6 +6,7 @@ import gymnasium
 import numpy as np
 import pytest
 import torch
+from helpers import one_env_config, write_hostile_checkpoint
 
 import mtnerve  # noqa: F401
 from mtnerve.checkpoint import CheckpointError
@@ -13,7 +14,6 @@ from mtnerve.inference import LoadedPolicy, UnsupportedBodyError, load_policy
 from mtnerve.morphology import Morphology
 from mtnerve.train import train
 from mtnerve.walkers import WALKER_SPECS
-from helpers import one_env_config, write_hostile_checkpoint
 
 ASSETS = Path(gymnasium.__file__).parent / "envs/mujoco/assets"
 
@@ -107,9 +107,9 @@ def test_checkpoint_holding_pickled_code_is_refused_without_running_it(tmp_path)
 
 
 def test_init_from_checkpoint_copies_shared_weights_to_a_model_of_other_bodies(trained):
+    from mtnerve.inference import init_from_checkpoint
     from mtnerve.models import build_model
     from mtnerve.ppo.normalizer import ObsNormalizer
-    from mtnerve.inference import init_from_checkpoint
 
     run, _ = trained
     loaded = load_policy(run)
@@ -131,9 +131,9 @@ def test_init_from_checkpoint_maps_per_task_weights_by_body_not_by_index(trained
     """Wolf is task 1 of the checkpoint and task 0 of the new run: its per-task layers (NerveNet's
     value MLP, every layer of the plain MLP) must come from checkpoint task 1, so the new model
     computes exactly what the trained one computes for Wolf."""
+    from mtnerve.inference import init_from_checkpoint
     from mtnerve.models import build_model
     from mtnerve.ppo.normalizer import ObsNormalizer
-    from mtnerve.inference import init_from_checkpoint
 
     run, _ = trained
     loaded = load_policy(run)

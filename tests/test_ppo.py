@@ -6,6 +6,7 @@ from pathlib import Path
 import gymnasium
 import pytest
 import torch
+from helpers import tiny_config
 
 from mtnerve.models import build_model
 from mtnerve.models.base import gaussian_log_prob
@@ -13,8 +14,6 @@ from mtnerve.morphology import Morphology
 from mtnerve.ppo import NonFiniteError, ObsNormalizer, PPOUpdater, RewardScaler, TaskBatch, ppo_loss
 from mtnerve.ppo.ppo import Minibatch, make_adam
 from mtnerve.ppo.rollout import task_morphologies
-from helpers import tiny_config
-
 
 GYM_ASSETS = Path(gymnasium.__file__).parent / "envs/mujoco/assets"
 
@@ -214,9 +213,11 @@ def test_rollout_bootstraps_time_limit_truncations_with_the_final_observation(bo
 def test_threaded_env_stepping_gives_the_same_rollout(bodies):
     """Envs stepped one by one on 2 or 3 Python threads, or as one MuJoCo Batch per body on 1, 2 or
     3 threads, fill the buffer exactly as one thread stepping them one by one does, episode ends and
-    resets included (3 envs per task: an uneven split), and report the episodes in the same order."""
+    resets included (3 envs per task: an uneven split), and report the episodes in the same order.
+    (On MuJoCo 3, which has no batch, only the Python threads.)"""
     import gymnasium as gym
 
+    from mtnerve.envs.batched import Batch
     from mtnerve.ppo import EnvStepper, RolloutBuffer, TaskEnvs, collect_rollout
 
     cfg = tiny_config()
@@ -239,6 +240,8 @@ def test_threaded_env_stepping_gives_the_same_rollout(bodies):
     one, episodes = rollout(1, batched=False)
     assert one.truncated.any() and len(episodes) > 0
     for threads, batched in ((2, False), (3, False), (1, True), (2, True), (3, True)):
+        if batched and Batch is None:
+            continue
         other, other_episodes = rollout(threads, batched)
         assert other_episodes == episodes
         for name in ("rewards", "values", "logprobs", "terminated", "truncated", "final_values", "last_values"):

@@ -5,11 +5,11 @@ import json
 import math
 
 import pytest
+from helpers import one_env_config
 
 import mtnerve  # noqa: F401
 from mtnerve.robustness import CELLS_FILE, STUDY_LEVELS, factors_for, run_sweep
 from mtnerve.train import train
-from helpers import one_env_config
 
 SMALL = dict(episodes=1, seed=0, grid=(0.5, 1.0, 1.5), max_steps=15, progress=False, plots=False)
 

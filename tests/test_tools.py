@@ -5,10 +5,10 @@ import json
 from pathlib import Path
 
 import pytest
+from helpers import one_env_config
 
 import mtnerve  # noqa: F401
 from mtnerve.train import train
-from helpers import one_env_config
 
 REPO = Path(__file__).resolve().parent.parent
 

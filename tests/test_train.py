@@ -11,6 +11,7 @@ from pathlib import Path
 import pytest
 import torch
 import yaml
+from helpers import tiny_config
 
 from mtnerve import cli, precision
 from mtnerve.checkpoint import latest_checkpoint, list_checkpoints, load_checkpoint
@@ -18,7 +19,6 @@ from mtnerve.config import load_config, save_config
 from mtnerve.ppo.ppo import NonFiniteError, PPOUpdater
 from mtnerve.precision import bf16_units
 from mtnerve.train import TrainingError, resume_config, train
-from helpers import tiny_config
 
 REPO = Path(__file__).resolve().parent.parent
 BATCH = 128  # env steps per iteration of tiny_config

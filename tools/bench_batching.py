@@ -163,7 +163,7 @@ def main() -> None:
     with torch.no_grad():
         for n in (1, 4, 16, 64):
             o = [torch.randn(n, m.obs_dim) for m in bodies]
-            t = median_ms(lambda: model(o, tasks), args.reps)
+            t = median_ms(lambda o=o: model(o, tasks), args.reps)
             g = n * len(bodies)
             print(f"{'envs per body = ' + str(n):40s} {g:7d} {t:9.3f} {1e3 * t / g:9.1f}")
 

@@ -61,7 +61,7 @@ class BodyGraph:
     _tiles: dict = field(default_factory=dict, repr=False)
 
     @classmethod
-    def of(cls, morphology: Morphology, graph: str = "tree") -> "BodyGraph":
+    def of(cls, morphology: Morphology, graph: str = "tree") -> BodyGraph:
         if graph not in GRAPH_KINDS:
             raise ValueError(f"graph must be one of {GRAPH_KINDS}, got {graph!r}")
         node_types = morphology.node_types
@@ -159,7 +159,7 @@ class GraphBatch:
 
     # ------------------------------------------------------------------ construction
     @classmethod
-    def build(cls, groups: Sequence[tuple[BodyGraph, int]]) -> "GraphBatch":
+    def build(cls, groups: Sequence[tuple[BodyGraph, int]]) -> GraphBatch:
         """Slice each body's tiled single-graph structure to ``k_i`` copies and add group offsets,
         writing into preallocated arrays (fresh memory is slow to touch on this kind of machine).
 
@@ -235,7 +235,7 @@ class GraphBatch:
         )
 
     @classmethod
-    def from_heterodata(cls, data, groups: Sequence[tuple[BodyGraph, int]]) -> "GraphBatch":
+    def from_heterodata(cls, data, groups: Sequence[tuple[BodyGraph, int]]) -> GraphBatch:
         """The structure of an already collated PyG batch (``Batch.from_data_list`` of the groups'
         per-sample graphs, in group-major order), recomputing degrees and action rows from it.
         Uncached and slower than :meth:`build`; it exists so the same model can run on a PyG batch

@@ -9,12 +9,11 @@ steps). A model batches all groups into one forward pass internally.
 
 from __future__ import annotations
 
+import math
 from abc import ABC, abstractmethod
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import ClassVar
-
-import math
 
 import torch
 from torch import Tensor, nn
