@@ -102,8 +102,8 @@ class TrainConfig:
     keep_checkpoints: how many of the newest checkpoints stay on disk.
     torch_threads: ``torch.set_num_threads`` for the PPO update (and everything but the rollout).
         More than 1 pays only on an otherwise idle machine: each of the update's parallel regions
-        waits for its slowest thread, and beside one other busy process a 2-thread update ran 5.9×
-        slower than a 1-thread one on a 2-CPU machine (``tools/bench_threads.py``).
+        waits for its slowest thread, and beside one other busy process a 2-thread update ran
+        4.5–5.9× slower than a 1-thread one on a 2-CPU machine (``tools/bench_threads.py``).
     rollout_threads: torch threads while collecting the rollout. Its forwards are small (one graph
         per env) and gain nothing from more threads, while idle OpenMP workers spin against the
         single-threaded MuJoCo stepping: with 2 update threads on the 2-core dev machine, a 1-thread
