@@ -27,12 +27,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from bench_update import fixed_batches  # noqa: E402
-
-from mtnerve.config import load_config  # noqa: E402
-from mtnerve.models import build_model  # noqa: E402
-from mtnerve.ppo.ppo import PPOUpdater  # noqa: E402
-from mtnerve.ppo.rollout import task_morphologies  # noqa: E402
+from bench_update import update_setup  # noqa: E402
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -40,13 +35,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--config", default="configs/nervenet_multitask.yaml")
     parser.add_argument("--rounds", type=int, default=4)
     args = parser.parse_args(argv)
-    cfg = load_config(args.config, ["ppo.epochs=1", "ppo.lr=1e-7"])  # a tiny lr: the weights barely move
-    bodies = task_morphologies(cfg.env, body_nodes=cfg.model.body_nodes)
-    torch.manual_seed(0)
-    policy = build_model(cfg.model, bodies)
-    batches = fixed_batches(policy, bodies, 2048)
-    updater = PPOUpdater(policy, cfg.ppo)
-    updater.start_iteration(0.0)
+    cfg, bodies, _, batches, updater = update_setup(args.config)
     minibatches = -(-2048 * len(bodies) // cfg.ppo.minibatch_size)
     torch.set_num_threads(1)
     updater.update(batches)  # warm-up (and the kernels' build)

@@ -161,19 +161,26 @@ def time_shares(fn) -> str:
             f"everything else {1 - (mm + step) / total:.0%}")
 
 
-def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--config", default="configs/nervenet_multitask.yaml")
-    parser.add_argument("--reps", type=int, default=4)
-    args = parser.parse_args(argv)
-    torch.set_num_threads(1)
-    cfg = load_config(args.config, ["ppo.epochs=1", "ppo.lr=1e-7"])  # a tiny lr: the weights barely move
+def update_setup(config: str):
+    """``(cfg, bodies, policy, batches, updater)`` for timing one-epoch updates of ``config``'s model on
+    :func:`fixed_batches` of 2048 samples per body (``tools/bench_threads.py`` uses it too)."""
+    cfg = load_config(config, ["ppo.epochs=1", "ppo.lr=1e-7"])  # a tiny lr: the weights barely move
     bodies = task_morphologies(cfg.env, body_nodes=cfg.model.body_nodes)
     torch.manual_seed(0)
     policy = build_model(cfg.model, bodies)
     batches = fixed_batches(policy, bodies, 2048)
     updater = PPOUpdater(policy, cfg.ppo)
     updater.start_iteration(0.0)
+    return cfg, bodies, policy, batches, updater
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--config", default="configs/nervenet_multitask.yaml")
+    parser.add_argument("--reps", type=int, default=4)
+    args = parser.parse_args(argv)
+    torch.set_num_threads(1)
+    cfg, bodies, policy, batches, updater = update_setup(args.config)
     small = [torch.randn(2, m.obs_dim) for m in bodies]
     tasks = list(range(len(bodies)))
 
