@@ -91,6 +91,15 @@ class MetricsLog:
             f.flush()
 
 
+def bar_names(names: list[str], width: int = 6) -> dict[str, str]:
+    """Each body's label in the progress bar: its first ``width`` characters, or the whole name for
+    every body where two of those prefixes would be the same (a dict keyed by label would drop one)."""
+    short = [name[:width] for name in names]
+    if len(set(short)) < len(short):
+        short = list(names)
+    return dict(zip(names, short))
+
+
 def _finite_or_none(x: float) -> float | None:
     return None if x is None or not math.isfinite(x) else float(x)
 
@@ -156,6 +165,7 @@ def train(
 
     # --- bodies, policy, optimiser, normalisers
     names = task_names(cfg.env)
+    short = bar_names(names)
     n, T = cfg.env.envs_per_walker, cfg.ppo.steps_per_env
     tasks = [TaskEnvs([make_env_fn(cfg.env, i, cfg.model.body_nodes)] * n, threads=cfg.train.env_threads) for i in range(len(names))]
     morphs = [t.morphology for t in tasks]
@@ -297,7 +307,7 @@ def train(
             if iteration % cfg.train.checkpoint_every == 0 or iteration == num_iterations:
                 checkpoint()
             bar.update(steps * E)
-            recent = {name[:6]: f"{row[f'return/{name}']:.0f}" for name in names if row[f"return/{name}"] is not None}
+            recent = {short[name]: f"{row[f'return/{name}']:.0f}" for name in names if row[f"return/{name}"] is not None}
             bar.set_postfix(sps=f"{(global_step - start_step) / (time.perf_counter() - start_time):.0f}", **recent)
     finally:
         bar.close()

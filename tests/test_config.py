@@ -59,6 +59,25 @@ def test_bad_config_values_are_refused_naming_the_key(data, overrides, key):
     assert str(err.value).startswith(key + ":"), str(err.value)
 
 
+@pytest.mark.parametrize("stems", [("robot", "robot"), ("Hopper",)])
+def test_bodies_that_would_share_a_name_are_refused(tmp_path, stems):
+    """A body's name is its walker or its MJCF file's stem, and metrics are keyed by it
+    (``return/<name>``): two files with one stem, or a file named like a walker, would merge."""
+    xml = (Path(__file__).parents[1] / "morphologies" / "Walker-Hopper.xml").read_text()
+    files = []
+    for i, stem in enumerate(stems):
+        path = tmp_path / f"d{i}" / f"{stem}.xml"
+        path.parent.mkdir()
+        path.write_text(xml)
+        files.append(str(path))
+    data = {"env": {"walkers": ["Hopper", "Wolf"], "xml_files": files}}
+    with pytest.raises(ConfigError, match=rf"^env\.xml_files\[{len(files) - 1}\]: .*named '{stems[-1]}'"):
+        config_from_dict(data)
+    data["env"]["xml_files"] = files[:-1] + [str(Path(files[-1]).with_name("other.xml"))]
+    Path(data["env"]["xml_files"][-1]).write_text(xml)
+    assert config_from_dict(data).env.num_tasks == 2 + len(files)  # renamed: accepted
+
+
 def test_load_config_names_the_file_and_key(tmp_path):
     path = tmp_path / "bad.yaml"
     path.write_text(yaml.safe_dump({"train": {"total_steps": -1}}))

@@ -18,7 +18,7 @@ from mtnerve.checkpoint import latest_checkpoint, list_checkpoints, load_checkpo
 from mtnerve.config import load_config, save_config
 from mtnerve.ppo.ppo import NonFiniteError, PPOUpdater
 from mtnerve.precision import bf16_units
-from mtnerve.train import TrainingError, resume_config, train
+from mtnerve.train import TrainingError, bar_names, resume_config, train
 
 REPO = Path(__file__).resolve().parent.parent
 BATCH = 128  # env steps per iteration of tiny_config
@@ -224,3 +224,12 @@ def test_a_bfloat16_run_warns_exactly_where_the_cpu_has_no_bf16_arithmetic(tmp_p
     exact = capsys.readouterr().err
     assert ("emulated and slower than float32" in low) is not native
     assert "bfloat16" not in exact
+
+
+def test_progress_bar_labels_stay_distinct():
+    """The bar shows six-character labels, unless two bodies' labels would be the same: then full names."""
+    walkers = ["HalfHumanoid", "Hopper", "Horse", "Ostrich", "Wolf"]
+    assert list(bar_names(walkers).values()) == ["HalfHu", "Hopper", "Horse", "Ostric", "Wolf"]
+    mine = ["Hopper", "my_robot_a", "my_robot_b"]
+    labels = bar_names(mine)
+    assert list(labels.values()) == mine and len(set(labels.values())) == len(mine)
