@@ -106,10 +106,17 @@ def load_checkpoint(path: str | Path) -> dict[str, Any]:
     try:
         state = torch.load(path, map_location="cpu", weights_only=True)
     except pickle.UnpicklingError as exc:
-        raise CheckpointError(
-            f"{path}: refused to load: the file holds objects other than plain tensors and data "
-            f"(a weights_only load rejects them rather than run their code): {exc}"
-        ) from None
+        # torch's message also suggests loading again with weights_only=False: never pass that on.
+        lines = [line.strip() for line in str(exc).splitlines() if line.strip()]
+        named = next((line for line in lines if "GLOBAL" in line), None)
+        if named is not None:
+            raise CheckpointError(
+                f"{path}: refused to load: the file holds an object that is not plain tensors and data "
+                f"({named}); a weights_only load rejects it rather than run its code. Do not load it with "
+                "weights_only=False unless you trust where it came from"
+            ) from None
+        detail = next((line for line in lines if line.startswith("Unsupported")), type(exc).__name__)
+        raise CheckpointError(f"{path}: not a readable checkpoint (corrupt, or not written by torch.save): {detail}") from None
     except Exception as exc:  # torn or foreign files
         raise CheckpointError(f"{path}: not a readable checkpoint: {type(exc).__name__}: {exc}") from None
     if not isinstance(state, dict) or state.get("format") != FORMAT:

@@ -60,9 +60,18 @@ def test_checkpoint_with_a_code_running_pickle_is_refused_without_running_it(tmp
     marker = tmp_path / "marker"
     path = tmp_path / "evil.pt"
     torch.save({"format": FORMAT, "version": VERSION, "policy": RunsCode(marker)}, path)
-    with pytest.raises(CheckpointError, match="refused"):
+    with pytest.raises(CheckpointError, match="refused") as err:
         load_checkpoint(path)
     assert not marker.exists()
+    assert "GLOBAL" in str(err.value) and "will likely succeed" not in str(err.value)  # names it, no unsafe advice
+
+
+def test_a_file_that_is_not_a_checkpoint_is_a_clear_error_without_unsafe_advice(tmp_path):
+    path = tmp_path / "notes.pt"
+    path.write_bytes(b"garbage, not a torch file\n")
+    with pytest.raises(CheckpointError, match="not a readable checkpoint") as err:
+        load_checkpoint(path)
+    assert "weights_only" not in str(err.value)
 
 
 def test_torn_checkpoint_file_gives_a_clear_error(tmp_path, trained):
