@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import re
 import types
 import typing
 from dataclasses import asdict, dataclass, field
@@ -190,7 +191,7 @@ def _coerce(value: Any, tp: Any, key: str) -> Any:
         return value
     if tp is int:
         if isinstance(value, bool) or not isinstance(value, int):
-            # Accept 1e6-style integers written as floats, which YAML reads as float.
+            # Accept integers written as floats (1e6, 2.0e5).
             if isinstance(value, float) and value.is_integer():
                 return int(value)
             raise ConfigError(f"{key}: expected an integer, got {value!r}")
@@ -278,6 +279,43 @@ def _check_values(cfg: Config) -> None:
         choice(cfg.wandb.mode, ("online", "offline", "disabled"), "wandb.mode")
 
 
+class ConfigLoader(yaml.SafeLoader):
+    """PyYAML's safe loader with two changes for config files. Numbers such as ``1e-3`` are floats
+    (YAML 1.1, which PyYAML implements, reads them as strings: its floats need a dot; YAML 1.2 and
+    most people read them as numbers). And a key given twice in one mapping is an error (PyYAML keeps
+    the last one silently)."""
+
+    def construct_mapping(self, node, deep=False):
+        if isinstance(node, yaml.MappingNode):
+            seen = set()
+            for key_node, _ in node.value:
+                if key_node.tag == "tag:yaml.org,2002:merge":  # `<<: *anchor` may be overridden by design
+                    continue
+                key = self.construct_object(key_node, deep=deep)
+                try:
+                    twice = key in seen
+                except TypeError:  # an unhashable key: the base class reports it
+                    continue
+                if twice:
+                    raise yaml.constructor.ConstructorError(
+                        "while reading a mapping", node.start_mark, f"found the key {key!r} twice", key_node.start_mark
+                    )
+                seen.add(key)
+        return super().construct_mapping(node, deep=deep)
+
+
+ConfigLoader.add_implicit_resolver(  # YAML 1.2's floats: an exponent without a dot counts (1e-3, 5E6)
+    "tag:yaml.org,2002:float",
+    re.compile(r"^[-+]?(?:[0-9][0-9_]*)(?:\.[0-9_]*)?[eE][-+]?[0-9]+$"),
+    list("-+0123456789"),
+)
+
+
+def read_yaml(text: Any) -> Any:
+    """Parse a config file's YAML (a string or an open file) with :class:`ConfigLoader`."""
+    return yaml.load(text, Loader=ConfigLoader)  # a SafeLoader subclass: plain data only
+
+
 def parse_override(text: str) -> tuple[list[str], Any]:
     """``"ppo.lr=1e-4"`` → ``(["ppo", "lr"], 0.0001)``; the value is read as YAML."""
     if "=" not in text:
@@ -287,7 +325,7 @@ def parse_override(text: str) -> tuple[list[str], Any]:
     if not all(path):
         raise ConfigError(f"{key}: malformed dotted key")
     try:
-        value = yaml.safe_load(raw) if raw.strip() else ""
+        value = read_yaml(raw) if raw.strip() else ""
     except yaml.YAMLError as exc:
         raise ConfigError(f"{key}: cannot read value {raw!r}: {exc}") from exc
     # "1e-4" is a string to YAML 1.1 (no dot in the mantissa); read such numbers as floats.
@@ -333,7 +371,7 @@ def load_config(path: str | Path, overrides: list[str] | None = None) -> Config:
         raise ConfigError(f"{path}: no such config file")
     with open(path) as f:
         try:
-            data = yaml.safe_load(f)
+            data = read_yaml(f)
         except yaml.YAMLError as exc:
             raise ConfigError(f"{path}: not valid YAML: {exc}") from exc
     if data is not None and not isinstance(data, dict):

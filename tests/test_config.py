@@ -78,6 +78,22 @@ def test_bodies_that_would_share_a_name_are_refused(tmp_path, stems):
     assert config_from_dict(data).env.num_tasks == 2 + len(files)  # renamed: accepted
 
 
+def test_numbers_with_an_exponent_in_a_config_file_are_numbers(tmp_path):
+    """PyYAML (YAML 1.1) reads ``1e-3`` as a string; a config file means the number."""
+    path = tmp_path / "exp.yaml"
+    path.write_text("ppo:\n  lr: 1e-3\n  clip_coef: 2E-1\ntrain:\n  total_steps: 2e5\n")
+    cfg = load_config(path)
+    assert (cfg.ppo.lr, cfg.ppo.clip_coef, cfg.train.total_steps) == (1e-3, 0.2, 200000)
+    assert load_config(path, ["ppo.lr=5e-4"]).ppo.lr == 5e-4
+
+
+def test_a_key_given_twice_in_a_config_file_is_refused(tmp_path):
+    path = tmp_path / "twice.yaml"
+    path.write_text("ppo:\n  lr: 1.0e-3\n  epochs: 4\n  lr: 2.0\n")
+    with pytest.raises(ConfigError, match=r"(?s)twice\.yaml: not valid YAML: .*found the key 'lr' twice.*line 4"):
+        load_config(path)
+
+
 def test_load_config_names_the_file_and_key(tmp_path):
     path = tmp_path / "bad.yaml"
     path.write_text(yaml.safe_dump({"train": {"total_steps": -1}}))
