@@ -200,6 +200,9 @@ def train(
             dw.extend(saved)
         iteration, global_step = int(ckpt["iteration"]), int(ckpt["global_step"])
         metrics.truncate_after(global_step)
+        if iteration >= num_iterations:
+            print(f"mtnerve: the run already has {global_step} env steps, train.total_steps is "
+                  f"{cfg.train.total_steps}: nothing to train (a larger --total-steps extends it)", file=sys.stderr)  # fmt: skip
     else:
         if metrics.path.exists():
             metrics.path.unlink()

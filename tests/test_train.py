@@ -76,6 +76,15 @@ def test_stopped_run_resumes_to_the_requested_total_with_continuous_metrics(tmp_
     assert_continuous(read_metrics(run), 512)
 
 
+def test_resuming_a_finished_run_with_a_smaller_total_says_so_and_changes_nothing(tmp_path, capsys):
+    run = tmp_path / "run"
+    train(tiny_config(total_steps=256), run)
+    before = read_metrics(run)
+    result = train(resume_config(run, ["train.total_steps=128"]), run, resume=True)
+    assert result.global_step == 256 and read_metrics(run) == before
+    assert "already has 256 env steps" in capsys.readouterr().err
+
+
 def test_run_killed_with_sigkill_resumes_and_ends_at_the_same_total(tmp_path):
     run = tmp_path / "run"
     config = tmp_path / "tiny.yaml"
