@@ -266,6 +266,18 @@ def _check_values(cfg: Config) -> None:
              f"{x!r} would be named {Path(x).stem!r} like an earlier body; rename the file")  # fmt: skip
     need(e.num_tasks > 0, "env.walkers", "no bodies to train on (env.walkers and env.xml_files are both empty)")
     need(e.envs_per_walker > 0, "env.envs_per_walker", f"must be positive, got {e.envs_per_walker}")
+    if e.env_kwargs:
+        import inspect
+
+        from mtnerve.envs.walker_env import WalkerEnv
+
+        # The options go to gym.make (its max_episode_steps) and on to WalkerEnv (its keyword-only
+        # options); the rollout sets body_nodes and the env checker itself.
+        params = inspect.signature(WalkerEnv.__init__).parameters
+        known = sorted([k for k, p in params.items() if p.kind is inspect.Parameter.KEYWORD_ONLY and k != "body_nodes"]
+                       + ["max_episode_steps"])  # fmt: skip
+        for k in e.env_kwargs:
+            need(k in known, f"env.env_kwargs.{k}", f"not an environment option; the options are {known}")
 
     need(t.total_steps > 0, "train.total_steps", f"must be a positive number of env steps, got {t.total_steps}")
     need(t.torch_threads > 0, "train.torch_threads", f"must be positive, got {t.torch_threads}")

@@ -51,6 +51,7 @@ def test_dotted_overrides_set_nested_values():
         ({}, ["wandb.mode=sometimes"], "wandb.mode"),
         ({}, ["train.precision=float16"], "train.precision"),
         ({}, ["train.rollout_threads=0"], "train.rollout_threads"),
+        ({"env": {"env_kwargs": {"ctrl_cost": 0.1, "bogus": 1}}}, [], "env.env_kwargs.bogus"),  # unknown env option
     ],
 )
 def test_bad_config_values_are_refused_naming_the_key(data, overrides, key):
