@@ -19,7 +19,7 @@ from typing import Any
 
 import yaml
 
-from mtnerve.models.config import MODEL_KINDS, ModelConfig
+from mtnerve.models.config import LAYER_LISTS, MODEL_CHOICES, MODEL_KINDS, ModelConfig
 from mtnerve.walkers import WALKERS
 
 
@@ -241,6 +241,14 @@ def _check_values(cfg: Config) -> None:
 
     p, e, t, m = cfg.ppo, cfg.env, cfg.train, cfg.model
     choice(m.kind, MODEL_KINDS, "model.kind")
+    for key, allowed in MODEL_CHOICES.items():
+        choice(getattr(m, key), allowed, f"model.{key}")
+    need(m.hidden > 0, "model.hidden", f"must be positive, got {m.hidden}")
+    need(m.propagation_steps > 0, "model.propagation_steps", f"must be positive, got {m.propagation_steps}")
+    need(math.isfinite(m.init_log_std), "model.init_log_std", f"must be a finite number, got {m.init_log_std}")
+    for key in LAYER_LISTS:
+        for i, width in enumerate(getattr(m, key)):
+            need(width > 0, f"model.{key}[{i}]", f"a layer width must be positive, got {width}")
     for key in ("steps_per_env", "epochs", "minibatch_size"):
         need(getattr(p, key) > 0, f"ppo.{key}", f"must be positive, got {getattr(p, key)}")
     need(0.0 < p.gamma <= 1.0, "ppo.gamma", f"must be in (0, 1], got {p.gamma}")

@@ -5,6 +5,17 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 MODEL_KINDS = ("nervenet", "treenet", "mlp", "mlp_sharing", "mlp_aggregation")
+# The allowed values of the graph models' options (the config's checks and the models' share them).
+MODEL_CHOICES = {
+    "message": ("mlp", "attention"),
+    "aggregation": ("mean", "sum", "max"),
+    "update": ("gru", "mlp"),
+    "output": ("shared", "per_stem"),
+    "log_std": ("shared", "per_stem"),
+    "value": ("mlp", "gnn", "shared"),
+    "value_readout": ("root", "pool"),
+}
+LAYER_LISTS = ("message_layers", "input_layers", "output_layers", "value_layers", "mlp_layers")
 
 
 @dataclass

@@ -34,20 +34,13 @@ from torch import Tensor, nn
 from mtnerve.graph import GraphBatch, GraphBatchCache, star_edge_types
 from mtnerve.models import kernels
 from mtnerve.models.base import Body, Policy, PolicyOutput
-from mtnerve.models.config import ModelConfig
+from mtnerve.models.config import MODEL_CHOICES, ModelConfig
 from mtnerve.models.layers import POLICY_GAIN, VALUE_GAIN, mlp, ortho_linear
 from mtnerve.morphology import NODE_FEATURES, Morphology
 from mtnerve.precision import propagation_autocast
 
 EdgeType = tuple[str, str, str]
 
-MESSAGES = ("mlp", "attention")
-AGGREGATIONS = ("mean", "sum", "max")
-UPDATES = ("gru", "mlp")
-OUTPUTS = ("shared", "per_stem")
-LOG_STDS = ("shared", "per_stem")
-VALUES = ("mlp", "gnn", "shared")
-READOUTS = ("root", "pool")
 
 
 def _key(et: EdgeType) -> str:
@@ -352,10 +345,7 @@ class NerveNet(Policy):
 
     def __init__(self, cfg: ModelConfig, morphologies: Sequence[Morphology]) -> None:
         super().__init__(morphologies)
-        for name, allowed in [
-            ("message", MESSAGES), ("aggregation", AGGREGATIONS), ("update", UPDATES), ("output", OUTPUTS),
-            ("log_std", LOG_STDS), ("value", VALUES), ("value_readout", READOUTS),
-        ]:  # fmt: skip
+        for name, allowed in MODEL_CHOICES.items():
             _check(name, getattr(cfg, name), allowed)
         if not self.morphologies:
             raise ValueError("NerveNet needs at least one training body")
