@@ -282,8 +282,8 @@ def _check_values(cfg: Config) -> None:
         # The options go to gym.make (its max_episode_steps) and on to WalkerEnv (its keyword-only
         # options); the rollout sets body_nodes and the env checker itself.
         params = inspect.signature(WalkerEnv.__init__).parameters
-        known = sorted([k for k, p in params.items() if p.kind is inspect.Parameter.KEYWORD_ONLY and k != "body_nodes"]
-                       + ["max_episode_steps"])  # fmt: skip
+        options = [k for k, param in params.items() if param.kind is inspect.Parameter.KEYWORD_ONLY and k != "body_nodes"]
+        known = sorted([*options, "max_episode_steps"])
         for k in e.env_kwargs:
             need(k in known, f"env.env_kwargs.{k}", f"not an environment option; the options are {known}")
 

@@ -42,7 +42,6 @@ from mtnerve.precision import propagation_autocast
 EdgeType = tuple[str, str, str]
 
 
-
 def _key(et: EdgeType) -> str:
     return "__".join(et)
 
