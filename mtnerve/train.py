@@ -181,7 +181,6 @@ def train(
     E = len(tasks) * n
     steps_per_env_total = math.ceil(cfg.train.total_steps / E)
     total_steps = steps_per_env_total * E  # rounded up to whole control steps of every env
-    num_iterations = math.ceil(steps_per_env_total / T)
     iteration, global_step = 0, 0
 
     metrics = MetricsLog(run_dir / "metrics.jsonl")
@@ -200,7 +199,7 @@ def train(
             dw.extend(saved)
         iteration, global_step = int(ckpt["iteration"]), int(ckpt["global_step"])
         metrics.truncate_after(global_step)
-        if iteration >= num_iterations:
+        if global_step >= total_steps:
             print(f"mtnerve: the run already has {global_step} env steps, train.total_steps is "
                   f"{cfg.train.total_steps}: nothing to train (a larger --total-steps extends it)", file=sys.stderr)  # fmt: skip
     else:
@@ -250,9 +249,11 @@ def train(
     row: dict[str, Any] = {}
     done_here = 0
     try:
-        while iteration < num_iterations and (max_iterations is None or done_here < max_iterations):
+        while global_step < total_steps and (max_iterations is None or done_here < max_iterations):
             t_iter = time.perf_counter()
-            steps = min(T, steps_per_env_total - iteration * T)
+            # From the steps done, not the iteration count: a run extended after a short last iteration
+            # (--resume with a larger total) still ends at its new total.
+            steps = min(T, steps_per_env_total - global_step // E)
             lr = updater.start_iteration(global_step / total_steps)
             torch.set_num_threads(cfg.train.rollout_threads)
             times = collect_rollout(policy, tasks, buffer, obs_norm, reward_scaler, steps, stepper)
@@ -307,7 +308,7 @@ def train(
             if wb is not None:
                 wb.log({k: v for k, v in row.items() if v is not None}, step=global_step)
 
-            if iteration % cfg.train.checkpoint_every == 0 or iteration == num_iterations:
+            if iteration % cfg.train.checkpoint_every == 0 or global_step >= total_steps:
                 checkpoint()
             bar.update(steps * E)
             recent = {short[name]: f"{row[f'return/{name}']:.0f}" for name in names if row[f"return/{name}"] is not None}

@@ -85,6 +85,17 @@ def test_resuming_a_finished_run_with_a_smaller_total_says_so_and_changes_nothin
     assert "already has 256 env steps" in capsys.readouterr().err
 
 
+def test_a_finished_run_extended_after_a_short_last_iteration_ends_at_the_new_total(tmp_path):
+    """200 steps are one iteration of 128 and a short one of 72; extended to 400 the run must add
+    128 + 72 more, counted from the steps done (counting from the iteration number it stopped at 344)."""
+    run = tmp_path / "run"
+    assert train(tiny_config(total_steps=200), run).global_step == 200
+    result = train(resume_config(run, ["train.total_steps=400"]), run, resume=True)
+    assert result.global_step == 400
+    assert [r["global_step"] for r in read_metrics(run)] == [128, 200, 328, 400]
+    assert load_checkpoint(run)["global_step"] == 400
+
+
 def test_run_killed_with_sigkill_resumes_and_ends_at_the_same_total(tmp_path):
     run = tmp_path / "run"
     config = tmp_path / "tiny.yaml"
