@@ -154,7 +154,8 @@ def train(
     elif list_checkpoints(run_dir):
         raise TrainingError(f"{run_dir} already holds a run with checkpoints; continue it with --resume {run_dir}")
     run_dir.mkdir(parents=True, exist_ok=True)
-    save_config(cfg, run_dir / "config.yaml")
+    if ckpt is None:
+        save_config(cfg, run_dir / "config.yaml")
 
     random.seed(cfg.train.seed)
     np.random.seed(cfg.train.seed)
@@ -186,6 +187,7 @@ def train(
     metrics = MetricsLog(run_dir / "metrics.jsonl")
     if ckpt is not None:
         check_compatible(ckpt, cfg, morphs)
+        save_config(cfg, run_dir / "config.yaml")  # only now: a refused resume leaves the run as it was
         load_policy_state(policy, ckpt)
         updater.load_state_dict(ckpt["updater"])
         if obs_norm is not None:

@@ -14,7 +14,7 @@ import yaml
 from helpers import tiny_config
 
 from mtnerve import cli, precision
-from mtnerve.checkpoint import latest_checkpoint, list_checkpoints, load_checkpoint
+from mtnerve.checkpoint import CheckpointError, latest_checkpoint, list_checkpoints, load_checkpoint
 from mtnerve.config import load_config, save_config
 from mtnerve.ppo.ppo import NonFiniteError, PPOUpdater
 from mtnerve.precision import bf16_units
@@ -94,6 +94,18 @@ def test_a_finished_run_extended_after_a_short_last_iteration_ends_at_the_new_to
     assert result.global_step == 400
     assert [r["global_step"] for r in read_metrics(run)] == [128, 200, 328, 400]
     assert load_checkpoint(run)["global_step"] == 400
+
+
+def test_a_refused_resume_leaves_the_run_as_it_was(tmp_path):
+    """A resume whose overrides do not fit the checkpoint is refused, and the run's config.yaml is not
+    rewritten with them (a plain resume afterwards must still work)."""
+    run = tmp_path / "run"
+    train(tiny_config(total_steps=256), run)
+    saved = (run / "config.yaml").read_text()
+    with pytest.raises(CheckpointError, match="model.hidden"):
+        train(resume_config(run, ["model.hidden=32", "train.total_steps=384"]), run, resume=True)
+    assert (run / "config.yaml").read_text() == saved
+    assert train(resume_config(run, ["train.total_steps=384"]), run, resume=True).global_step == 384
 
 
 def test_run_killed_with_sigkill_resumes_and_ends_at_the_same_total(tmp_path):
