@@ -266,12 +266,14 @@ def _check_values(cfg: Config) -> None:
     for i, w in enumerate(e.walkers):
         choice(w, WALKERS, f"env.walkers[{i}]")
     need(len(set(e.walkers)) == len(e.walkers), "env.walkers", f"names a walker twice: {e.walkers}")
+    from mtnerve.ppo.rollout import task_names  # the naming rule: a walker's name, or the file's stem
+
+    names = task_names(e)  # metrics are keyed by them (return/<name>), and so are checkpoints' bodies
     for i, x in enumerate(e.xml_files):
         need(Path(x).is_file(), f"env.xml_files[{i}]", f"no such MJCF file {x!r}")
-        # A body is named by its walker or its file's stem (metrics keys return/<name>, checkpoints' bodies).
-        earlier = list(e.walkers) + [Path(y).stem for y in e.xml_files[:i]]
-        need(Path(x).stem not in earlier, f"env.xml_files[{i}]",
-             f"{x!r} would be named {Path(x).stem!r} like an earlier body; rename the file")  # fmt: skip
+        j = len(e.walkers) + i
+        need(names[j] not in names[:j], f"env.xml_files[{i}]",
+             f"{x!r} would be named {names[j]!r} like an earlier body; rename the file")  # fmt: skip
     need(e.num_tasks > 0, "env.walkers", "no bodies to train on (env.walkers and env.xml_files are both empty)")
     need(e.envs_per_walker > 0, "env.envs_per_walker", f"must be positive, got {e.envs_per_walker}")
     if e.env_kwargs:
