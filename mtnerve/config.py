@@ -350,7 +350,8 @@ def parse_override(text: str) -> tuple[list[str], Any]:
         value = read_yaml(raw) if raw.strip() else ""
     except yaml.YAMLError as exc:
         raise ConfigError(f"{key}: cannot read value {raw!r}: {exc}") from exc
-    # "1e-4" is a string to YAML 1.1 (no dot in the mantissa); read such numbers as floats.
+    # ConfigLoader already reads 1e-4 as a number; this still takes the forms it leaves as strings
+    # (a quoted '1e-4', .5e-3) as floats, as overrides always have.
     if isinstance(value, str):
         try:
             value = float(value) if any(c in value.lower() for c in "e.") and value.strip() else value
