@@ -131,11 +131,12 @@ class LoadedPolicy:
         morphology: Morphology,
         deterministic: bool = True,
         *,
-        low: float | np.ndarray = -1.0,
-        high: float | np.ndarray = 1.0,
+        low: float | np.ndarray | None = None,
+        high: float | np.ndarray | None = None,
         generator: torch.Generator | None = None,
     ) -> np.ndarray:
-        """Raw observations of ``morphology`` → actions clipped to ``[low, high]``.
+        """Raw observations of ``morphology`` → actions clipped to ``[low, high]`` (by default the
+        body's control range, ``morphology.action_low`` / ``action_high``: its environment's action space).
 
         obs: ``(k, obs_dim)`` for ``k`` environments of the body, or one ``(obs_dim,)`` observation.
         Returns ``(k, act_dim)`` (or ``(act_dim,)``) float32 numpy actions in the body's actuator order:
@@ -159,6 +160,8 @@ class LoadedPolicy:
             if not deterministic:
                 noise = torch.randn(action.shape, generator=generator, dtype=action.dtype)
                 action = action + noise * out.log_std[0].exp()
+        low = morphology.action_low if low is None else low
+        high = morphology.action_high if high is None else high
         a = np.clip(action.numpy(), low, high).astype(np.float32)
         return a[0] if single else a
 

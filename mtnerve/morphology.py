@@ -108,10 +108,16 @@ class Morphology:
     root_kind: str  # "planar" (slide x, slide z, hinge y), "free", "fixed" or "other"
     obs_layout: tuple[ObsSegment, ...]
     action_nodes: tuple[int, ...]  # node index driven by each actuator, in actuator order
-    # Where each flat observation entry comes from in concat(qpos, qvel) (qvel offset by nq).
+    # Where each flat observation entry comes from in concat(qpos, qvel) (qvel offset by nq), and how:
+    # obs = obs_sign * (state[obs_state_index] - obs_offset), velocities then clipped to ±QVEL_CLIP.
     obs_state_index: np.ndarray = field(repr=False)
     obs_is_vel: np.ndarray = field(repr=False)
+    obs_offset: np.ndarray = field(repr=False)  # qpos0 of each position entry (a joint's ``ref``), else 0
+    obs_sign: np.ndarray = field(repr=False)  # -1 where a root joint's axis points along -x, -y or -z
+    action_low: np.ndarray = field(repr=False)  # (act_dim,) float32: the ctrlrange, or -1 where unlimited
+    action_high: np.ndarray = field(repr=False)
     root_x_qpos: int | None = None  # qpos address of the forward (x) translation, if any
+    root_x_sign: float = 1.0  # -1 if that slide's axis is -x: world x = root_x_sign * qpos
     pitch_qpos: int | None = None  # qpos address of the root hinge about y, if any
     body_nodes: bool = False
 
@@ -137,23 +143,29 @@ class Morphology:
         for a in range(model.nu):
             if model.actuator_trntype[a] != mujoco.mjtTrn.mjTRN_JOINT:
                 trn = mujoco.mjtTrn(model.actuator_trntype[a]).name
-                raise fail(f"actuator {_name(model, 'actuator', a)!r} acts through {trn}; only joint actuators are supported")
+                raise fail(f"actuator {_label(model, 'actuator', a)} acts through {trn}; only joint actuators are supported")
             j = int(model.actuator_trnid[a, 0])
             if j in actuated:
-                raise fail(f"joint {_name(model, 'joint', j)!r} is driven by more than one actuator")
+                raise fail(f"joint {_label(model, 'joint', j)} is driven by more than one actuator")
             actuated[j] = a
         for j in range(model.njnt):
             if model.jnt_type[j] == mujoco.mjtJoint.mjJNT_BALL:
-                raise fail(f"joint {_name(model, 'joint', j)!r} is a ball joint, which is not supported")
+                raise fail(f"joint {_label(model, 'joint', j)} is a ball joint, which is not supported")
 
         root_body = _find_root_body(model, actuated, fail)
         root_joints = [j for j in _body_joints(model, root_body) if j not in actuated]
+        root_name = _name(model, "body", root_body)
         for j in range(model.njnt):
-            if j not in actuated and model.jnt_bodyid[j] != root_body:
-                raise fail(f"joint {_name(model, 'joint', j)!r} is neither actuated nor a root joint of the torso")
+            b = int(model.jnt_bodyid[j])
+            # Joints outside the root's subtree belong to other objects of the scene: simulated, not observed.
+            if j not in actuated and b != root_body and _is_descendant(model, b, root_body):
+                raise fail(
+                    f"joint {_label(model, 'joint', j)} of body {_name(model, 'body', b)!r} has no actuator; "
+                    f"below the root body {root_name!r} every joint must be actuated"
+                )
         for j in actuated:
             if model.jnt_type[j] == mujoco.mjtJoint.mjJNT_FREE:
-                raise fail(f"free joint {_name(model, 'joint', j)!r} is actuated, which is not supported")
+                raise fail(f"free joint {_label(model, 'joint', j)} is actuated, which is not supported")
 
         # --- nodes, in MuJoCo's depth-first body order
         nodes: list[Node] = [Node(_name(model, "body", root_body), "root", "root", -1, root_body)]
@@ -174,39 +186,53 @@ class Morphology:
             last_node_of_body[b] = parent
         for j in actuated:
             if not any(n.joint_id == j for n in nodes):
-                raise fail(f"actuated joint {_name(model, 'joint', j)!r} is not below the root body")
+                raise fail(f"actuated joint {_label(model, 'joint', j)} is not below the root body {root_name!r}")
 
         # --- observation layout: the root's features, then (pos, vel) of each joint node
         state_index: list[int] = []
         is_vel: list[bool] = []
         segments: list[ObsSegment] = []
-        root_names, root_slots, root_src, root_vel, root_kind, root_x, pitch = _root_features(
-            model, root_joints, fail
-        )
-        segments.append(ObsSegment(0, 0, len(root_names), root_names, root_slots))
-        state_index += root_src
-        is_vel += root_vel
+        root = _root_features(model, root_joints, fail)
+        segments.append(ObsSegment(0, 0, len(root.names), root.names, root.slots))
+        state_index += root.src
+        is_vel += root.vel
+        sign = list(root.sign)
+        centred = list(root.centred)
         for k, node in enumerate(nodes):
             if node.type != "joint":
                 continue
             start = len(state_index)
             state_index += [int(model.jnt_qposadr[node.joint_id]), model.nq + int(model.jnt_dofadr[node.joint_id])]
             is_vel += [False, True]
+            sign += [1.0, 1.0]
+            centred += [True, False]
             segments.append(ObsSegment(k, start, start + 2, JOINT_FEATURES, (0, 1)))
+
+        # Positions count from the file's pose (qpos0: 0 unless a joint sets ``ref``, or a free
+        # joint's body sits above the origin), so the same body reads the same however it is written.
+        state = np.asarray(state_index, dtype=np.int64)
+        offset = np.where(centred, np.concatenate([model.qpos0, np.zeros(model.nv)])[state], 0.0)
 
         node_of_joint = {n.joint_id: k for k, n in enumerate(nodes) if n.type == "joint"}
         action_nodes = tuple(node_of_joint[int(model.actuator_trnid[a, 0])] for a in range(model.nu))
+        low, high = model.actuator_ctrlrange.T
+        limited = model.actuator_ctrllimited.astype(bool)
         return cls(
             name=name,
             source=source,
             nodes=tuple(nodes),
-            root_kind=root_kind,
+            root_kind=root.kind,
             obs_layout=tuple(segments),
             action_nodes=action_nodes,
-            obs_state_index=np.asarray(state_index, dtype=np.int64),
+            obs_state_index=state,
             obs_is_vel=np.asarray(is_vel, dtype=bool),
-            root_x_qpos=root_x,
-            pitch_qpos=pitch,
+            obs_offset=offset,
+            obs_sign=np.asarray(sign, dtype=np.float64),
+            action_low=np.where(limited, low, -1.0).astype(np.float32),
+            action_high=np.where(limited, high, 1.0).astype(np.float32),
+            root_x_qpos=root.x_qpos,
+            root_x_sign=root.x_sign,
+            pitch_qpos=root.pitch_qpos,
             body_nodes=body_nodes,
         )
 
@@ -241,6 +267,12 @@ class Morphology:
     def nodes_of_type(self, node_type: str) -> list[int]:
         """Global node indices of one type; a node's position in this list is its type-local index."""
         return [k for k, n in enumerate(self.nodes) if n.type == node_type]
+
+    @cached_property
+    def obs_is_raw_state(self) -> bool:
+        """True when the observation is the state entries as they are (no ``ref`` offsets, no
+        negative root axes: every walker of this project), so environments may skip the transform."""
+        return not self.obs_offset.any() and bool((self.obs_sign == 1.0).all())
 
     @cached_property
     def local_index(self) -> np.ndarray:
@@ -333,6 +365,12 @@ def _name(model: mujoco.MjModel, kind: str, i: int) -> str:
     return obj.name or f"{kind}{i}"
 
 
+def _label(model: mujoco.MjModel, kind: str, i: int) -> str:
+    """An element for a message: ``'name'``, or ``#i (unnamed)`` where the file gives it no name."""
+    name = getattr(model, kind)(i).name
+    return repr(name) if name else f"#{i} (unnamed)"
+
+
 def _body_joints(model: mujoco.MjModel, body: int) -> list[int]:
     start, num = int(model.body_jntadr[body]), int(model.body_jntnum[body])
     return list(range(start, start + num)) if start >= 0 else []
@@ -347,72 +385,107 @@ def _is_descendant(model: mujoco.MjModel, body: int, ancestor: int) -> bool:
 
 
 def _find_root_body(model: mujoco.MjModel, actuated: dict[int, int], fail) -> int:
-    """The top-level body whose subtree holds every actuated joint (the torso)."""
+    """The robot's root body (the torso): the top-level body whose subtree holds every actuated
+    joint, or, where that body is a welded (jointless) mount, the first body below it that has
+    unactuated joints and holds every actuated joint in its subtree."""
     tops = {int(model.body_rootid[model.jnt_bodyid[j]]) for j in actuated}
     if len(tops) != 1:
         names = sorted(_name(model, "body", b) for b in tops)
         raise fail(f"actuated joints lie in several separate bodies {names}; one connected body is supported")
-    top = tops.pop()
-    return top
+    root = tops.pop()
+    moved = {int(model.jnt_bodyid[j]) for j in actuated}
+    while not _body_joints(model, root):
+        kids = [b for b in range(root + 1, model.nbody) if model.body_parentid[b] == root]
+        holding = [b for b in kids if all(_is_descendant(model, m, b) for m in moved)]
+        if len(holding) != 1 or all(j in actuated for j in _body_joints(model, holding[0])):
+            break  # a fixed base (the mount is the root), or the actuated joints branch here
+        root = holding[0]
+    return root
 
 
-def _axis_name(axis: np.ndarray) -> str | None:
+def _axis(axis: np.ndarray) -> tuple[str, float] | None:
+    """``("x" | "y" | "z", ±1.0)`` for an axis along a coordinate axis, else ``None``."""
     k = int(np.argmax(np.abs(axis)))
     if abs(abs(axis[k]) - 1.0) > 1e-6:
         return None
-    return "xyz"[k]
+    return "xyz"[k], float(np.sign(axis[k]))
 
 
-def _root_features(model: mujoco.MjModel, root_joints: list[int], fail):
-    """Names, slots and state sources of the root node's features, plus the root's kind."""
-    names: list[str] = []
-    src: list[int] = []
-    vel: list[bool] = []
-    root_x = pitch = None
+@dataclass(frozen=True)
+class _RootFeatures:
+    """The root node's observation entries (in :data:`ROOT_FEATURES` order) and what the root is."""
+
+    names: tuple[str, ...]
+    slots: tuple[int, ...]
+    src: list[int]  # index into concat(qpos, qvel) of each entry
+    vel: list[bool]  # a velocity (clipped to ±QVEL_CLIP)
+    sign: list[float]  # -1 for a joint whose axis points along a negative coordinate axis
+    centred: list[bool]  # counted from qpos0 (every position but a free joint's quaternion)
+    kind: str
+    x_qpos: int | None
+    x_sign: float
+    pitch_qpos: int | None
+
+
+def _root_features(model: mujoco.MjModel, root_joints: list[int], fail) -> _RootFeatures:
+    """Names, slots, state sources and signs of the root node's features, plus the root's kind.
+
+    Every entry is expressed along the world's axes: a root slide or hinge whose axis is ``-z``
+    (say) gets sign -1, so that ``z`` is always the height and ``rot_y`` always the pitch."""
+    entries: list[tuple[str, int, bool, float, bool]] = []  # (name, src, vel, sign, centred)
+    x_qpos = pitch = None
+    x_sign = 1.0
     kinds = []
     for j in root_joints:
         jt = model.jnt_type[j]
         q, d = int(model.jnt_qposadr[j]), model.nq + int(model.jnt_dofadr[j])
         if jt == mujoco.mjtJoint.mjJNT_FREE:
             kinds.append("free")
-            root_x = q
-            names += ["z", "quat_w", "quat_x", "quat_y", "quat_z"]
-            src += [q + 2, q + 3, q + 4, q + 5, q + 6]
-            vel += [False] * 5
-            names += ["vel_x", "vel_y", "vel_z", "angvel_x", "angvel_y", "angvel_z"]
-            src += list(range(d, d + 6))
-            vel += [True] * 6
+            x_qpos = q
+            entries.append(("z", q + 2, False, 1.0, True))
+            entries += [(f"quat_{c}", q + 3 + i, False, 1.0, False) for i, c in enumerate("wxyz")]
+            entries += [(f"vel_{c}", d + i, True, 1.0, False) for i, c in enumerate("xyz")]
+            entries += [(f"angvel_{c}", d + 3 + i, True, 1.0, False) for i, c in enumerate("xyz")]
             continue
-        axis = _axis_name(model.jnt_axis[j])
-        if axis is None:
-            raise fail(f"root joint {_name(model, 'joint', j)!r} has axis {model.jnt_axis[j]}; only x/y/z axes are supported")
+        found = _axis(model.jnt_axis[j])
+        if found is None:
+            raise fail(f"root joint {_label(model, 'joint', j)} has axis {model.jnt_axis[j]}; only x/y/z axes are supported")
+        axis, sign = found
         if jt == mujoco.mjtJoint.mjJNT_SLIDE:
             kinds.append(f"slide_{axis}")
             if axis == "x":
-                root_x = q
+                x_qpos, x_sign = q, sign
             if axis == "z":  # horizontal positions are left out (translation invariance)
-                names.append("z"), src.append(q), vel.append(False)
-            names.append(f"vel_{axis}"), src.append(d), vel.append(True)
+                entries.append(("z", q, False, sign, True))
+            entries.append((f"vel_{axis}", d, True, sign, False))
         else:  # hinge
             kinds.append(f"hinge_{axis}")
             if axis == "y":
                 pitch = q
-            names.append(f"rot_{axis}"), src.append(q), vel.append(False)
-            names.append(f"angvel_{axis}"), src.append(d), vel.append(True)
+            entries.append((f"rot_{axis}", q, False, sign, True))
+            entries.append((f"angvel_{axis}", d, True, sign, False))
+    names = [e[0] for e in entries]
     if len(set(names)) != len(names):
         raise fail(f"root joints {[_name(model, 'joint', j) for j in root_joints]} repeat an axis")
     # Lay the root's features out in vocabulary order so every body orders them the same way.
-    order = sorted(range(len(names)), key=lambda i: ROOT_FEATURES.index(names[i]))
-    names = [names[i] for i in order]
-    src = [src[i] for i in order]
-    vel = [vel[i] for i in order]
-    slots = tuple(ROOT_FEATURES.index(n) for n in names)
+    entries.sort(key=lambda e: ROOT_FEATURES.index(e[0]))
     if not root_joints:
-        root_kind = "fixed"
+        kind = "fixed"
     elif kinds == ["free"]:
-        root_kind = "free"
+        kind = "free"
     elif sorted(kinds) == ["hinge_y", "slide_x", "slide_z"]:
-        root_kind = "planar"
+        kind = "planar"
     else:
-        root_kind = "other"
-    return tuple(names), slots, src, vel, root_kind, root_x, pitch
+        kind = "other"
+    return _RootFeatures(
+        names=tuple(e[0] for e in entries),
+        slots=tuple(ROOT_FEATURES.index(e[0]) for e in entries),
+        src=[e[1] for e in entries],
+        vel=[e[2] for e in entries],
+        sign=[e[3] for e in entries],
+        centred=[e[4] for e in entries],
+        kind=kind,
+        x_qpos=x_qpos,
+        x_sign=x_sign,
+        pitch_qpos=pitch,
+    )

@@ -133,6 +133,67 @@ def test_generic_env_on_an_unsupported_file_names_it():
         gym.make("mtnerve/Walker-v0", xml_file=str(GYM_ASSETS / "reacher.xml"))
 
 
+# ---------------------------------------------------------------------- one body written several ways
+HOPPER_VARIANTS = {
+    # Joint refs: qpos counts from ref, so the file's pose is qpos = ref (the thigh's range moves with it).
+    "refs": [('name="rootz" type="slide"', 'name="rootz" ref="0.4" type="slide"'),
+             ('name="rooty" type="hinge"', 'name="rooty" ref="10" type="hinge"'),
+             ('<joint name="thigh" range="-150 0"/>', '<joint name="thigh" ref="-20" range="-170 -20"/>')],
+    # Root axes along -x, -z, -y: the same motions with the signs of qpos and qvel flipped.
+    "flipped axes": [('axis="1 0 0" limited="false"', 'axis="-1 0 0" limited="false"'),
+                     ('axis="0 0 1" limited="false"', 'axis="0 0 -1" limited="false"'),
+                     ('type="hinge" axis="0 1 0" limited="false"', 'type="hinge" axis="0 -1 0" limited="false"')],
+    # The torso on a welded mount, and a free ball (no contacts) elsewhere in the scene.
+    "mount and ball": [('<body name="torso" pos="0 0 1.215">', '<body name="mount"><body name="torso" pos="0 0 1.215">'),
+                       ("</body>\n  </worldbody>", "</body></body>\n    <body name=\"ball\" pos=\"0 3 1\"><freejoint/>"
+                        "<geom type=\"sphere\" size=\"0.1\" contype=\"0\" conaffinity=\"0\"/></body>\n  </worldbody>")],
+}  # fmt: skip
+
+
+def _hopper_file(tmp_path: Path, name: str, edits: list[tuple[str, str]]) -> Path:
+    text = Path(WALKER_SPECS["Hopper"].xml_path).read_text()
+    for old, new in edits:
+        assert text.count(old) == 1, old
+        text = text.replace(old, new)
+    path = tmp_path / f"{name.replace(' ', '_')}.xml"
+    path.write_text(text)
+    return path
+
+
+@pytest.mark.parametrize("variant", HOPPER_VARIANTS)
+def test_a_body_reads_the_same_however_its_file_writes_it(tmp_path, variant):
+    """Joint refs, root axes that point the other way, a welded mount and another object in the
+    scene change qpos, not the body: its graph, observations (the height counts from the file's
+    pose, the root's axes are the world's), rewards and distances stay those of the plain file.
+    The variant's WalkerBatch observes the same as its env."""
+    plain = _hopper_file(tmp_path, "plain", [])
+    other = _hopper_file(tmp_path, variant, HOPPER_VARIANTS[variant])
+    envs = [gym.make("mtnerve/Walker-v0", xml_file=str(f), reset_noise=0.0) for f in (plain, other)]
+    morphs = [e.unwrapped.morphology for e in envs]
+    assert [n.name for n in morphs[0].nodes] == [n.name for n in morphs[1].nodes]
+    assert morphs[0].obs_layout == morphs[1].obs_layout
+    obs = [e.reset(seed=0)[0] for e in envs]
+    np.testing.assert_allclose(obs[1], obs[0], atol=1e-9)
+    rng = np.random.default_rng(0)
+    for _ in range(40):
+        action = rng.uniform(-1, 1, 3)
+        (o0, r0, _, _, i0), (o1, r1, _, _, i1) = (e.step(action) for e in envs)
+        np.testing.assert_allclose(o1, o0, atol=1e-4)
+        assert r1 == pytest.approx(r0, abs=1e-4) and i1["distance"] == pytest.approx(i0["distance"], abs=1e-6)
+    assert abs(i0["distance"]) > 1e-3  # it moved, so the sign of x was tested
+    from mtnerve.envs.batched import Batch, WalkerBatch
+
+    if Batch is not None:
+        single = gym.make("mtnerve/Walker-v0", xml_file=str(other), reset_noise=0.0, disable_env_checker=True)
+        batch = WalkerBatch([gym.make("mtnerve/Walker-v0", xml_file=str(other), reset_noise=0.0, disable_env_checker=True)])
+        assert np.array_equal(batch.reset(seeds=[0])[0], single.reset(seed=0)[0])
+        for _ in range(10):
+            action = rng.uniform(-1, 1, 3)
+            o, r, *_ = single.step(action)
+            bo, br, *_, bd = batch.step(action[None])
+            assert np.array_equal(bo[0], o) and br[0] == r
+
+
 def test_same_seed_same_episode():
     def run(seed):
         env = WalkerEnv("Hopper")

@@ -97,6 +97,23 @@ def test_only_graph_models_drive_an_unseen_body(trained):
         assert isinstance(UnsupportedBodyError("x"), ValueError)
 
 
+def test_act_clips_to_the_bodys_control_range_by_default(trained, tmp_path):
+    """A body whose motors take controls in [0.5, 2] (not the walkers' [-1, 1]): ``act`` without
+    bounds stays inside its env's action space, the same as passing the space's bounds."""
+    loaded = load_policy(trained[0])
+    if loaded.model_kind != "nervenet":
+        pytest.skip("only graph models drive a body they were not trained on")
+    text = Path(WALKER_SPECS["Hopper"].xml_path).read_text().replace('ctrlrange="-1 1"', 'ctrlrange="0.5 2"')
+    (tmp_path / "hopper_ranged.xml").write_text(text)
+    env = gymnasium.make("mtnerve/Walker-v0", xml_file=str(tmp_path / "hopper_ranged.xml"))
+    m = env.unwrapped.morphology
+    obs = random_obs(m, 16)
+    got = loaded.act(obs, m)
+    assert all(env.action_space.contains(a) for a in got)
+    np.testing.assert_array_equal(got, loaded.act(obs, m, low=env.action_space.low, high=env.action_space.high))
+    assert (m.action_low, m.action_high) == (pytest.approx([0.5] * 3), pytest.approx([2.0] * 3))
+
+
 def test_checkpoint_holding_pickled_code_is_refused_without_running_it(tmp_path):
     marker = tmp_path / "pwned"
     bad = tmp_path / "evil.pt"

@@ -194,5 +194,15 @@ def test_ball_joint_is_refused(tmp_path):
 
 
 def test_passive_joint_below_the_root_is_refused():
-    with pytest.raises(MorphologyError, match="inverted_pendulum.xml.*'hinge' is neither actuated"):
+    with pytest.raises(MorphologyError, match="inverted_pendulum.xml.*'hinge' of body 'pole' has no actuator; below the root body 'cart'"):
         Morphology.from_xml(GYM_ASSETS / "inverted_pendulum.xml")
+
+
+def test_an_unnamed_joint_is_named_by_its_number_and_body(tmp_path):
+    p = _write(
+        tmp_path,
+        '<body name="shin" pos="0 0 -0.3"><joint name="knee" axis="0 1 0"/><joint axis="1 0 0"/><geom type="sphere" size="0.1"/></body>',
+        actuators='<motor joint="knee"/>',
+    )
+    with pytest.raises(MorphologyError, match=r"joint #2 \(unnamed\) of body 'shin' has no actuator"):
+        Morphology.from_xml(p)

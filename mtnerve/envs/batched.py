@@ -105,7 +105,8 @@ class WalkerBatch:
         self.frame_skip, self.dt = first.frame_skip, first.dt
         self.alive_bonus, self.ctrl_cost_weight = first.alive_bonus, first.ctrl_cost_weight
         self.reset_noise, self.reset_noise_kind = first.reset_noise, first.reset_noise_kind
-        self.x_col = m.root_x_qpos
+        self.x_col, self.x_sign = m.root_x_qpos, m.root_x_sign
+        self.morphology = m
         self.state_index = m.obs_state_index
         self.obs_low = np.where(m.obs_is_vel, -QVEL_CLIP, -np.inf)
         self.obs_high = np.where(m.obs_is_vel, QVEL_CLIP, np.inf)
@@ -119,6 +120,8 @@ class WalkerBatch:
     def _observe(self) -> np.ndarray:
         """Every simulation's observation ``(n, obs_dim)`` float32, as ``WalkerEnv._obs``."""
         state = np.concatenate([self.qpos, self.qvel], axis=1)[:, self.state_index]
+        if not self.morphology.obs_is_raw_state:
+            state = self.morphology.obs_sign * (state - self.morphology.obs_offset)
         np.clip(state, self.obs_low, self.obs_high, out=state)
         return state.astype(np.float32)
 
@@ -142,7 +145,7 @@ class WalkerBatch:
             else:
                 self.qvel[j] = self.init_qvel + n * rng.standard_normal(nv)
         self.batch.forward(ids)
-        self.x_start[ids] = self.qpos[ids, self.x_col]
+        self.x_start[ids] = self.x_sign * self.qpos[ids, self.x_col]
         self.elapsed[ids] = 0
         self.obs[ids] = self._observe()[ids]
         return self.obs
@@ -156,10 +159,10 @@ class WalkerBatch:
         a = np.asarray(actions, dtype=np.float64)
         if a.shape != self.ctrl.shape:
             raise ValueError(f"actions have shape {a.shape}, expected {self.ctrl.shape}")
-        x_before = self.qpos[:, self.x_col].copy()
+        x_before = self.x_sign * self.qpos[:, self.x_col]  # a new array: the world x, as WalkerEnv.torso_x
         self.ctrl[:] = a
         self.batch.step(nstep=self.frame_skip)
-        x_after = self.qpos[:, self.x_col].copy()
+        x_after = self.x_sign * self.qpos[:, self.x_col]
 
         forward = (x_after - x_before) / self.dt
         terminated = self._unhealthy(self.qpos, self.qvel, self.xpos, self.site_xpos)

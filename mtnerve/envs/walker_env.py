@@ -97,12 +97,16 @@ class WalkerEnv(gym.Env):
         self.morphology = Morphology.from_model(self.model, name=name, source=str(xml_file), body_nodes=body_nodes)
         self.data = mujoco.MjData(self.model)
         if self.morphology.root_x_qpos is None:
-            raise MorphologyError(f"{xml_file}: the root has no forward (x) translation, so there is no forward reward")
+            raise MorphologyError(
+                f"{xml_file}: the root body {self.morphology.nodes[0].name!r} has no unactuated x slide or free joint, "
+                "so there is no forward motion to reward (an actuated joint is a joint node, not the root's)"
+            )
         self._scale_model(self.mass_scale, self.strength_scale)
 
         self.dt = self.model.opt.timestep * self.frame_skip
         self._root_body = self.morphology.nodes[0].body_id
         self._state_index = self.morphology.obs_state_index
+        self._affine = not self.morphology.obs_is_raw_state
         is_vel = self.morphology.obs_is_vel
         self._obs_low = np.where(is_vel, -QVEL_CLIP, -np.inf)
         self._obs_high = np.where(is_vel, QVEL_CLIP, np.inf)
@@ -113,10 +117,7 @@ class WalkerEnv(gym.Env):
 
         obs_dim = self.morphology.obs_dim
         self.observation_space = gym.spaces.Box(-np.inf, np.inf, shape=(obs_dim,), dtype=np.float32)
-        low, high = self.model.actuator_ctrlrange.T.astype(np.float32)
-        limited = self.model.actuator_ctrllimited.astype(bool)
-        low, high = np.where(limited, low, -1.0).astype(np.float32), np.where(limited, high, 1.0).astype(np.float32)
-        self.action_space = gym.spaces.Box(low, high, dtype=np.float32)
+        self.action_space = gym.spaces.Box(self.morphology.action_low, self.morphology.action_high, dtype=np.float32)
         self.render_mode = render_mode
         self._render_size = (height, width)
         self._renderer: mujoco.Renderer | None = None
@@ -130,7 +131,9 @@ class WalkerEnv(gym.Env):
 
     # ------------------------------------------------------------------ accessors (dm_control style)
     def torso_x(self) -> float:
-        return float(self.data.qpos[self.morphology.root_x_qpos])
+        """The root's world x (its x slide's qpos, negated if the slide's axis is -x)."""
+        m = self.morphology
+        return float(m.root_x_sign * self.data.qpos[m.root_x_qpos])
 
     def torso_height(self) -> float:
         return float(self.data.xpos[self._root_body, 2])
@@ -141,6 +144,8 @@ class WalkerEnv(gym.Env):
     def _obs(self) -> np.ndarray:
         state = np.concatenate([self.data.qpos, self.data.qvel])
         obs = state[self._state_index]
+        if self._affine:  # positions from the file's pose, root axes along the world's (Morphology.obs_offset)
+            obs = self.morphology.obs_sign * (obs - self.morphology.obs_offset)
         np.clip(obs, self._obs_low, self._obs_high, out=obs)  # ±QVEL_CLIP on velocities, nothing else
         return obs.astype(np.float32)
 
