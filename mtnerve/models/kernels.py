@@ -44,6 +44,7 @@ import os
 import shutil
 import sys
 import sysconfig
+import threading
 import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -97,24 +98,18 @@ def extension():
         return None
     if _ext is None and _build_error is None:
         try:
-            from torch.utils.cpp_extension import load
-
             if shutil.which("ninja") is None:  # the pip-installed ninja of an environment that was not activated
                 os.environ["PATH"] = sysconfig.get_path("scripts") + os.pathsep + os.environ.get("PATH", "")
-            print("mtnerve: loading the fused CPU kernels (compiled on first use, about 30 s)...", file=sys.stderr)
-            _ext = load(
-                name=f"mtnerve_kernels_{_cpu_tag()}",
-                sources=[str(_SOURCE)],
-                # -ffast-math lets GCC call glibc's vector expf/tanhf. The kernels test no value for NaN or inf,
-                # so a non-finite input still gives a non-finite output (tests/test_kernels.py checks it).
-                # -mprefer-vector-width=512: on AVX-512 CPUs GCC otherwise vectorizes 8 wide and calls glibc's
-                # AVX2 tanhf/expf, which took 2.3 / 1.3 ns per value against 0.7 / 0.7 at 16 wide on a Cascade
-                # Lake-class CPU; the GRU forward kernel ran 25-35% faster and a float32 minibatch 72.1 → 68.7 ms
-                # (ad hoc A/B of the two builds in one process). Without AVX-512 the flag changes nothing.
-                extra_cflags=["-O3", "-march=native", "-mprefer-vector-width=512", "-ffast-math", "-fopenmp"],
-                extra_ldflags=["-fopenmp"],
-                verbose=False,
-            )
+            # Said only when loading takes long, i.e. it compiles (a cached build loads in about a second).
+            notice = threading.Timer(
+                3.0, print, ["mtnerve: compiling the fused CPU kernels (first use on this CPU, about 30 s)..."],
+                {"file": sys.stderr, "flush": True},
+            )  # fmt: skip
+            notice.start()
+            try:
+                _ext = _load_kernels()
+            finally:
+                notice.cancel()
         except Exception as exc:  # noqa: BLE001 -- no compiler, no ninja, a failed build: all fall back
             _build_error = f"{type(exc).__name__}: {exc}"
     if _ext is None:
@@ -127,6 +122,25 @@ def extension():
         )
         _mode = "torch"  # a failed auto build: stop trying (and warning) for the rest of the process
     return _ext
+
+
+def _load_kernels():
+    """Build (or load the cached build of) ``kernels.cpp`` with ``torch.utils.cpp_extension.load``."""
+    from torch.utils.cpp_extension import load
+
+    return load(
+        name=f"mtnerve_kernels_{_cpu_tag()}",
+        sources=[str(_SOURCE)],
+        # -ffast-math lets GCC call glibc's vector expf/tanhf. The kernels test no value for NaN or inf,
+        # so a non-finite input still gives a non-finite output (tests/test_kernels.py checks it).
+        # -mprefer-vector-width=512: on AVX-512 CPUs GCC otherwise vectorizes 8 wide and calls glibc's
+        # AVX2 tanhf/expf, which took 2.3 / 1.3 ns per value against 0.7 / 0.7 at 16 wide on a Cascade
+        # Lake-class CPU; the GRU forward kernel ran 25-35% faster and a float32 minibatch 72.1 → 68.7 ms
+        # (ad hoc A/B of the two builds in one process). Without AVX-512 the flag changes nothing.
+        extra_cflags=["-O3", "-march=native", "-mprefer-vector-width=512", "-ffast-math", "-fopenmp"],
+        extra_ldflags=["-fopenmp"],
+        verbose=False,
+    )
 
 
 def _fast(*tensors: Tensor) -> bool:
