@@ -118,7 +118,9 @@ def load_checkpoint(path: str | Path) -> dict[str, Any]:
         detail = next((line for line in lines if line.startswith("Unsupported")), type(exc).__name__)
         raise CheckpointError(f"{path}: not a readable checkpoint (corrupt, or not written by torch.save): {detail}") from None
     except Exception as exc:  # torn or foreign files
-        raise CheckpointError(f"{path}: not a readable checkpoint: {type(exc).__name__}: {exc}") from None
+        raise CheckpointError(
+            f"{path}: not a readable checkpoint (corrupt, or not written by torch.save): {type(exc).__name__}: {exc}"
+        ) from None
     if not isinstance(state, dict) or state.get("format") != FORMAT:
         raise CheckpointError(f"{path}: not an mtnerve checkpoint (no format tag {FORMAT!r})")
     if state.get("version") != VERSION:

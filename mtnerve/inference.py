@@ -240,6 +240,12 @@ def init_from_checkpoint(policy: Policy, path: str | Path, obs_normalizer: Any =
         src = _source_key(key, policy.per_task, source)
         if src is not None and src in saved and saved[src].shape == value.shape:
             take[key] = saved[src]
+    if not take:
+        raise CheckpointError(
+            f"{ckpt['path']}: --init-from would copy nothing: no parameter of this model matches one of the "
+            "checkpoint's by name, shape and body (a per-body model, such as an MLP, shares no weights with "
+            "a model of other bodies)"
+        )
     policy.load_state_dict(take, strict=False)
     restored = False
     if obs_normalizer is not None and ckpt.get("obs_normalizer") is not None:

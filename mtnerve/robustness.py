@@ -164,6 +164,17 @@ def _label(checkpoint: str, model: str) -> str:
     return f"{model} ({run})"
 
 
+def checkpoint_labels(pairs: Sequence[tuple[str, str]]) -> dict[str, str]:
+    """``{checkpoint: label}`` for ``(checkpoint, model)`` pairs, one distinct label each: ``model (run)``,
+    with the checkpoint's file name added where two share a run name (two checkpoints of one run, or
+    two runs in folders of one name), and its whole path where even that repeats. The summary and
+    the plot group by label, so a shared label would average different checkpoints together."""
+    ckpts = dict(pairs)
+    base = {c: _label(c, m) for c, m in ckpts.items()}
+    labels = {c: f"{v[:-1]}, {Path(c).stem})" if list(base.values()).count(v) > 1 else v for c, v in base.items()}
+    return {c: f"{ckpts[c]} ({c})" if list(labels.values()).count(v) > 1 else v for c, v in labels.items()}
+
+
 def run_sweep(
     checkpoints: Sequence[str | Path],
     out: str | Path,
@@ -186,11 +197,16 @@ def run_sweep(
     from tqdm import tqdm
 
     from mtnerve.inference import load_policy
-    from mtnerve.walkers import WALKERS
+    from mtnerve.morphology import Morphology
+    from mtnerve.walkers import WALKER_SPECS, WALKERS
 
+    if episodes < 1:
+        raise ValueError(f"episodes must be at least 1, got {episodes}")
+    if max_steps is not None and max_steps < 1:
+        raise ValueError(f"max_steps must be at least 1 (or None: whole episodes), got {max_steps}")
     out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    # Load every checkpoint here first: bad paths fail before any work, and run dirs resolve to one file.
+    # Load every checkpoint and check it drives every walker asked of it here first: bad paths and
+    # bodies a model cannot drive (an MLP's unseen walker) fail before any work, and run dirs resolve to one file.
     resolved: list[tuple[str, str, list[str]]] = []
     for c in checkpoints:
         p = load_policy(c)
@@ -199,7 +215,10 @@ def run_sweep(
         unknown = [w for w in ws if w not in WALKERS]
         if unknown:
             raise ValueError(f"unknown walkers {unknown}; choose from {list(WALKERS)}")
+        for w in ws:
+            p.check(Morphology.from_xml(WALKER_SPECS[w].xml_path, name=w))
         resolved.append((str(Path(p.path).resolve()), p.model_kind, ws))
+    out.mkdir(parents=True, exist_ok=True)
 
     cells: list[Cell] = []
     for ckpt, _, ws in resolved:
@@ -251,6 +270,7 @@ def results_table(cell_rows: Sequence[dict], grid: Sequence[float] = DEFAULT_GRI
 
     The ratio is NaN where the unperturbed mean return is not positive (a ratio of it means nothing)."""
     by = {(r["checkpoint"], r["walker"], round(r["mass"], 6), round(r["strength"], 6)): r for r in cell_rows}
+    labels = checkpoint_labels([(r["checkpoint"], r["model"]) for r in cell_rows])
     rows = []
     for (ckpt, walker, m, s), r in by.items():
         if (m, s) != (1.0, 1.0) and m != 1.0 and s != 1.0:
@@ -266,7 +286,7 @@ def results_table(cell_rows: Sequence[dict], grid: Sequence[float] = DEFAULT_GRI
                 "checkpoint": ckpt, "model": r["model"], "walker": walker, "kind": kind, "factor": factor,
                 "mean": r["mean"], "std": r["std"], "ratio": ratio,
                 "source": "study+grid" if in_study and in_grid else "study" if in_study else "grid",
-                "episodes": r["episodes"], "label": _label(ckpt, r["model"]),
+                "episodes": r["episodes"], "label": labels[ckpt],
             })  # fmt: skip
     rows.sort(key=lambda x: (x["checkpoint"], x["walker"], x["kind"], x["factor"]))
     return rows
@@ -338,6 +358,7 @@ def plot_sweep(rows: Sequence[dict], path: Path) -> None:
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from matplotlib.lines import Line2D
 
     walkers = sorted({r["walker"] for r in rows})
     labels = sorted({r["label"] for r in rows})
@@ -354,7 +375,7 @@ def plot_sweep(rows: Sequence[dict], path: Path) -> None:
                 if not pts:
                     continue
                 c = colors[n % len(colors)]
-                ax.plot([p[0] for p in pts], [p[1] for p in pts], "-", color=c, lw=1.2, label=label if (i, j) == (0, 0) else None)
+                ax.plot([p[0] for p in pts], [p[1] for p in pts], "-", color=c, lw=1.2)
                 st = [p for p in pts if "study" in p[2]]
                 gr = [p for p in pts if "study" not in p[2]]
                 ax.plot([p[0] for p in st], [p[1] for p in st], "o", color=c, ms=5)
@@ -364,7 +385,9 @@ def plot_sweep(rows: Sequence[dict], path: Path) -> None:
             if j == 0:
                 ax.set_ylabel("return ÷ unperturbed")
             ax.grid(alpha=0.3)
-    fig.legend(loc="upper center", ncol=max(1, len(labels)), fontsize=9, frameon=False)
+    # One entry per checkpoint, whichever panels it has points in.
+    handles = [Line2D([], [], color=colors[n % len(colors)], lw=1.2, label=label) for n, label in enumerate(labels)]
+    fig.legend(handles=handles, loc="upper center", ncol=max(1, len(labels)), fontsize=9, frameon=False)
     fig.tight_layout(rect=(0, 0, 1, 0.94))
     fig.savefig(path, dpi=110)
     plt.close(fig)

@@ -154,8 +154,6 @@ def train(
     elif list_checkpoints(run_dir):
         raise TrainingError(f"{run_dir} already holds a run with checkpoints; continue it with --resume {run_dir}")
     run_dir.mkdir(parents=True, exist_ok=True)
-    if ckpt is None:
-        save_config(cfg, run_dir / "config.yaml")
 
     random.seed(cfg.train.seed)
     np.random.seed(cfg.train.seed)
@@ -215,6 +213,7 @@ def train(
                 f"initialised from {report.path}: {len(report.loaded)} tensors copied, fresh: {report.skipped}",
                 file=sys.stderr,
             )
+        save_config(cfg, run_dir / "config.yaml")  # only now: a refused --init-from leaves no run behind
 
     def checkpoint() -> Path:
         state = {

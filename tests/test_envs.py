@@ -109,8 +109,9 @@ def test_mass_and_strength_scale_edit_the_model(walker):
 
 
 def test_bad_scales_and_walkers_are_refused():
-    with pytest.raises(ValueError, match="mass_scale"):
-        WalkerEnv("Hopper", mass_scale=0.0)
+    for bad in (0.0, float("inf"), float("nan")):
+        with pytest.raises(ValueError, match="mass_scale and strength_scale must be positive and finite"):
+            WalkerEnv("Hopper", mass_scale=bad)
     with pytest.raises(ValueError, match="unknown walker 'Snake'"):
         WalkerEnv("Snake")
     with pytest.raises(ValueError, match="walker= .* or xml_file="):

@@ -165,3 +165,15 @@ def test_init_from_checkpoint_maps_per_task_weights_by_body_not_by_index(trained
     torch.testing.assert_close(got.mean[0], want.mean[0])
     torch.testing.assert_close(got.log_std[0], want.log_std[0])
     torch.testing.assert_close(got.value[0], want.value[0])
+
+
+def test_init_from_that_would_copy_nothing_is_refused_and_leaves_no_run(trained, tmp_path):
+    """An MLP has no weights shared across bodies: fine-tuning one on a body it never saw would train
+    from scratch under a name that says otherwise, so it is refused before a run is written."""
+    run, _ = trained
+    if load_policy(run).model_kind == "nervenet":
+        pytest.skip("a graph model always shares its propagation and output weights")
+    cfg = one_env_config("mlp", walkers=("HalfHumanoid",), total_steps=64, seed=1)
+    with pytest.raises(CheckpointError, match="--init-from would copy nothing"):
+        train(cfg, tmp_path / "fine", init_from=run)
+    assert not (tmp_path / "fine" / "config.yaml").exists()

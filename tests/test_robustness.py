@@ -78,3 +78,32 @@ def test_changed_settings_are_new_cells(ckpt, tmp_path):
     run_sweep([ckpt], tmp_path, walkers=["Hopper"], workers=1, **SMALL)
     other = run_sweep([ckpt], tmp_path, walkers=["Hopper"], workers=1, **{**SMALL, "seed": 9})
     assert other.skipped == 0 and other.computed
+
+
+def test_two_checkpoints_of_one_run_stay_apart_in_the_summary(ckpt, tmp_path):
+    """The summary and the plot group by label: two checkpoints of one run (an early and a late one)
+    get one label each, so each has its own row rather than an average of the two."""
+    import shutil
+
+    from mtnerve.checkpoint import latest_checkpoint
+
+    run = tmp_path / "run"
+    shutil.copytree(ckpt, run)
+    last = latest_checkpoint(run)
+    early = last.with_name("ckpt_0000000.pt")
+    shutil.copy(last, early)
+    res = run_sweep([early, last], tmp_path / "sweep", walkers=["Hopper"], **SMALL)
+    labels = {r["label"] for r in res.rows}
+    assert labels == {"nervenet (run, ckpt_0000000)", f"nervenet (run, {last.stem})"}
+    summary = (tmp_path / "sweep" / "summary.md").read_text()
+    assert all(summary.count(f"| {label} |") == 2 for label in labels)  # a row in the mass and the strength table
+
+
+def test_a_walker_a_checkpoint_cannot_drive_is_refused_before_any_cell(tmp_path):
+    from mtnerve.inference import UnsupportedBodyError
+
+    run = tmp_path / "mlp"
+    train(one_env_config("mlp", walkers=("Hopper",), total_steps=32, seed=2), run)
+    with pytest.raises(UnsupportedBodyError, match="cannot drive body 'Wolf'"):
+        run_sweep([run], tmp_path / "sweep", walkers=["Hopper", "Wolf"], **SMALL)
+    assert not (tmp_path / "sweep").exists()

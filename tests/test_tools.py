@@ -39,6 +39,28 @@ def test_plot_runs_draws_one_panel_per_walker_from_metrics(run, tmp_path):
         assert set(xs) <= {r["global_step"] for r in rows}
 
 
+def test_plot_runs_gives_every_run_one_colour_and_a_legend_entry(run, tmp_path):
+    """A run with curves only in a later panel (its Hopper returns relabelled as Wolf's, as a
+    single-task Wolf run beside a Hopper run) is in the legend, in a colour of its own."""
+    import matplotlib.pyplot as plt
+
+    wolf = tmp_path / "wolf-only"
+    wolf.mkdir()
+    (wolf / "config.yaml").write_text((run / "config.yaml").read_text())
+    rows = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
+    relabel = lambda r: {k.replace("Hopper", "Wolf"): v for k, v in r.items() if "Wolf" not in k}  # noqa: E731
+    (wolf / "metrics.jsonl").write_text("".join(json.dumps(relabel(r)) + "\n" for r in rows))
+    plot = tool("plot_runs")
+    assert set(plot.read_run(run, "return")[1]) == {"Hopper"}  # the fixture's short run finishes Hopper episodes only
+    fig = plot.figure([run, wolf])
+    assert [t.get_text() for t in fig.legends[0].get_texts()] == [plot.read_run(d, "return")[0] for d in (run, wolf)]
+    hopper, wolf_panel = (ax for ax in fig.axes if ax.lines)
+    assert (hopper.get_title(), wolf_panel.get_title()) == ("Hopper", "Wolf")
+    assert hopper.lines[0].get_color() != wolf_panel.lines[0].get_color()
+    assert [h.get_color() for h in fig.legends[0].legend_handles] == [hopper.lines[0].get_color(), wolf_panel.lines[0].get_color()]
+    plt.close(fig)
+
+
 def test_plot_runs_fails_cleanly_on_a_folder_without_metrics(tmp_path, capsys):
     assert tool("plot_runs").main([str(tmp_path), "--out", str(tmp_path / "x.png")]) == 2
     assert "no metrics.jsonl" in capsys.readouterr().err
@@ -94,6 +116,62 @@ def test_multitask_ratio_is_one_for_a_run_against_itself_and_uses_the_last_rows(
     rows = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
     last = [r["return/Hopper"] for r in rows if r.get("return/Hopper") is not None][-1]
     assert ratio.final_returns(run, 1)[1]["Hopper"] == pytest.approx(last)
+
+
+def test_multitask_ratio_shows_a_walker_without_finished_episodes_and_leaves_it_out_of_the_mean(run, tmp_path, capsys):
+    short = tmp_path / "short"
+    short.mkdir()
+    rows = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
+    (short / "metrics.jsonl").write_text("".join(json.dumps({**r, "return/Wolf": None}) + "\n" for r in rows))
+    for walker in ("Hopper", "Wolf"):
+        (tmp_path / walker).symlink_to(run, target_is_directory=True)
+    ratio = tool("multitask_ratio")
+    assert ratio.main(["--pair", "short", str(short), str(tmp_path / "{walker}")]) == 0
+    out, err = capsys.readouterr()
+    assert "| Wolf | – |" in out and "n/a (no finished episode in the multi-task" in out
+    assert out.strip().splitlines()[-1] == "mean_ratio=1.00"  # Hopper against itself only
+    assert "no finished Wolf episode in the multi-task" in err and "left out of the mean" in err
+
+
+def _cmdline(pid: int) -> str:
+    try:
+        return Path(f"/proc/{pid}/cmdline").read_bytes().decode(errors="replace")
+    except OSError:  # gone already
+        return ""
+
+
+def test_a_sigterm_stops_the_sweep_and_its_workers(run, tmp_path):
+    """SIGTERM (a scheduler, ``kill``) ends the sweep as Ctrl-C does: exit 130, no worker left running."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    out = tmp_path / "sweep"
+    proc = subprocess.Popen([sys.executable, str(REPO / "tools" / "robustness_sweep.py"), "--checkpoint", str(run),
+                             "--walkers", "Hopper", "Wolf", "--episodes", "2", "--out", str(out), "--workers", "2"],
+                            stderr=subprocess.PIPE, text=True)  # fmt: skip
+    deadline = time.time() + 120
+    workers: list[int] = []
+    while time.time() < deadline and len(workers) < 2:  # the pool is up once both workers exist
+        time.sleep(0.5)
+        found = subprocess.run(["pgrep", "-P", str(proc.pid)], capture_output=True, text=True).stdout.split()
+        # the pool's workers, not multiprocessing's resource tracker (which ends once its parent has)
+        workers = [int(x) for x in found if "spawn_main" in _cmdline(int(x))]
+    time.sleep(2.0)
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 130 and "rerun the same command" in err
+    time.sleep(1.0)
+    alive = []
+    for pid in workers:
+        try:
+            os.kill(pid, 0)
+            alive.append(pid)
+        except ProcessLookupError:
+            pass
+    assert len(workers) == 2 and alive == []
 
 
 def test_multitask_ratio_refuses_a_pattern_without_walker_and_a_missing_run(run, tmp_path, capsys):

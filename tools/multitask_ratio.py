@@ -11,7 +11,8 @@ is the mean over its last ``--last`` logged iterations (default 40, as the paper
 per-walker step budget and update schedule.
 
 Prints a Markdown table (multi, single, ratio per walker, and the mean ratio per pair; a walker whose
-single-task return is not positive gets no ratio and stays out of the mean), writes it to ``--out`` if
+single-task return is not positive, or that has no finished episode in either run, gets no ratio and
+stays out of the mean, with a notice), writes it to ``--out`` if
 given, and as the last line ``mean_ratio=<first pair's mean ratio>``.
 """
 
@@ -24,8 +25,9 @@ import sys
 from pathlib import Path
 
 
-def final_returns(run_dir: Path, last: int) -> tuple[int, dict[str, float]]:
-    """``(global step, {walker: mean of the last `last` logged returns})`` of one run."""
+def final_returns(run_dir: Path, last: int) -> tuple[int, dict[str, float | None]]:
+    """``(global step, {walker: mean of the last `last` logged returns})`` of one run; ``None`` for a
+    walker the run logs ``return/<walker>`` for but never with a value (no episode of it finished)."""
     path = run_dir / "metrics.jsonl"
     if not path.is_file():
         raise SystemExit(f"error: {run_dir} has no metrics.jsonl (not a run directory?)")
@@ -40,9 +42,11 @@ def final_returns(run_dir: Path, last: int) -> tuple[int, dict[str, float]]:
     series: dict[str, list[float]] = {}
     for row in rows:
         for key, value in row.items():
-            if key.startswith("return/") and value is not None and math.isfinite(value):
-                series.setdefault(key[len("return/") :], []).append(float(value))
-    return int(rows[-1]["global_step"]), {w: sum(v[-last:]) / len(v[-last:]) for w, v in series.items()}
+            if key.startswith("return/"):
+                values = series.setdefault(key[len("return/") :], [])
+                if value is not None and math.isfinite(value):
+                    values.append(float(value))
+    return int(rows[-1]["global_step"]), {w: sum(v[-last:]) / len(v[-last:]) if v else None for w, v in series.items()}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -68,6 +72,15 @@ def main(argv: list[str] | None = None) -> int:
             if walker not in single_ret:
                 raise SystemExit(f"error: {single_dir} logs no return for {walker}")
             s = single_ret[walker]
+            if m is None or s is None:  # a run too short (or failed) to finish an episode of this walker
+                which = {(True, False): "multi-task run", (False, True): "single-task run"}.get(
+                    (m is None, s is None), "multi-task and single-task runs"
+                )
+                cells = [f"{r:.0f}" if r is not None else "–" for r in (m, s)]
+                lines.append(f"| {walker} | {cells[0]} | {cells[1]} ({s_step}) | n/a (no finished episode in the {which}) |")
+                print(f"multitask_ratio: {label}: no finished {walker} episode in the {which}; "
+                      "it is left out of the mean", file=sys.stderr)  # fmt: skip
+                continue
             if s <= 0:  # a ratio to a non-positive return means nothing: shown, left out of the mean
                 lines.append(f"| {walker} | {m:.0f} | {s:.0f} ({s_step}) | n/a (single-task return <= 0) |")
                 continue

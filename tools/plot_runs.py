@@ -43,6 +43,12 @@ def read_run(run_dir: Path, metric: str) -> tuple[str, dict[str, tuple[list[int]
     return f"{kind} ({run_dir.resolve().name})", curves
 
 
+def distinct_labels(labels: list[str], run_dirs: list[Path]) -> list[str]:
+    """The runs' labels, each made distinct where two runs share one (folders of one name, or one run
+    given twice) by adding the run's path."""
+    return [f"{label[:-1]}: {Path(d)})" if labels.count(label) > 1 else label for label, d in zip(labels, run_dirs)]
+
+
 def _smooth(ys: list[float], k: int) -> list[float]:
     if k <= 1:
         return ys
@@ -50,24 +56,44 @@ def _smooth(ys: list[float], k: int) -> list[float]:
 
 
 def plot_runs(run_dirs: list[Path], out: Path, metric: str = "return", smooth: int = 1) -> Path:
+    """Write :func:`figure` of the runs to ``out`` (PNG, PDF, SVG: by its suffix)."""
+    import matplotlib.pyplot as plt
+
+    fig = figure(run_dirs, metric, smooth)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+    return out
+
+
+def figure(run_dirs: list[Path], metric: str = "return", smooth: int = 1):
+    """A panel per walker of any run, a line per run in that run's colour, a legend entry per run."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from matplotlib.lines import Line2D
     from matplotlib.ticker import EngFormatter
 
     runs = [read_run(Path(d), metric) for d in run_dirs]
     walkers = sorted({w for _, curves in runs for w in curves})
     if not walkers:
         raise ValueError(f"no {metric}/<walker> values in {[str(d) for d in run_dirs]}")
+    for d, (_, curves) in zip(run_dirs, runs):
+        if not curves:
+            print(f"plot_runs: {d} has no {metric}/<walker> values yet; it has no line", file=sys.stderr)
+    labels = distinct_labels([label for label, _ in runs], run_dirs)
+    # One colour per run in every panel, and one legend entry per run (a single-task run has one panel).
+    colors = matplotlib.rcParams["axes.prop_cycle"].by_key()["color"]
+    color = [colors[i % len(colors)] for i in range(len(runs))]
     cols = min(len(walkers), 3)
     rows = math.ceil(len(walkers) / cols)
     fig, axes = plt.subplots(rows, cols, figsize=(4.2 * cols, 3.2 * rows), squeeze=False)
     for ax, w in zip(axes.flat, walkers):
-        for label, curves in runs:
+        for i, (_, curves) in enumerate(runs):
             if w in curves:
                 xs, ys = curves[w]
-                ax.plot(xs, _smooth(ys, smooth), label=label, lw=1.4)
+                ax.plot(xs, _smooth(ys, smooth), color=color[i], lw=1.4)
         ax.set_title(w)
         ax.xaxis.set_major_formatter(EngFormatter(sep=""))  # 150k, 1.5M: long step counts stay readable
         ax.set_xlabel("global step (env steps, all bodies)")
@@ -75,13 +101,10 @@ def plot_runs(run_dirs: list[Path], out: Path, metric: str = "return", smooth: i
         ax.grid(alpha=0.3)
     for ax in list(axes.flat)[len(walkers):]:
         ax.axis("off")
-    handles, labels = axes.flat[0].get_legend_handles_labels()
-    fig.legend(handles, labels, loc="upper center", ncol=max(1, min(len(runs), 4)), frameon=False, fontsize=9)
+    handles = [Line2D([], [], color=c, lw=1.4, label=label) for c, label in zip(color, labels)]
+    fig.legend(handles=handles, loc="upper center", ncol=max(1, min(len(runs), 4)), frameon=False, fontsize=9)
     fig.tight_layout(rect=(0, 0, 1, 0.93))
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=110)
-    plt.close(fig)
-    return out
+    return fig
 
 
 def main(argv: list[str] | None = None) -> int:

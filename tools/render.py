@@ -92,6 +92,9 @@ def main(argv: list[str] | None = None) -> int:
     # One thread: these networks are tiny, and a second torch thread spinning against the offscreen
     # renderer's threads made each step ~100x slower on 2 cores.
     torch.set_num_threads(1)
+    if min(args.steps, args.width, args.height) < 1 or not args.fps > 0:
+        print("render: error: --steps, --width and --height must be at least 1 and --fps positive", file=sys.stderr)
+        return 2
     if args.out.suffix.lower() not in (".mp4", ".gif"):
         print(f"render: error: --out must end in .mp4 or .gif, got {args.out}", file=sys.stderr)
         return 2

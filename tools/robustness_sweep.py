@@ -11,6 +11,7 @@ Writes DIR/results.csv, DIR/summary.md, DIR/robustness.png and DIR/cells.jsonl; 
 from __future__ import annotations
 
 import argparse
+import signal
 import sys
 from pathlib import Path
 
@@ -31,15 +32,22 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def _interrupt(signum, frame) -> None:
+    raise KeyboardInterrupt
+
+
 def main(argv: list[str] | None = None) -> int:
     import mtnerve  # noqa: F401  (registers the envs, sets MUJOCO_GL)
     from mtnerve.checkpoint import CheckpointError
     from mtnerve.robustness import run_sweep
 
     args = build_parser().parse_args(argv)
-    if args.episodes < 1 or args.workers < 1:
-        print("robustness_sweep: error: --episodes and --workers must be at least 1", file=sys.stderr)
+    if args.episodes < 1 or args.workers < 1 or (args.max_steps is not None and args.max_steps < 1):
+        print("robustness_sweep: error: --episodes, --workers and --max-steps must be at least 1", file=sys.stderr)
         return 2
+    # A SIGTERM (a job scheduler, `kill`) stops the sweep as Ctrl-C does: the worker pool is terminated
+    # on the way out instead of left running its cells, and the finished cells stay for a rerun.
+    previous = signal.signal(signal.SIGTERM, _interrupt)
     try:
         result = run_sweep(args.checkpoint, args.out, walkers=args.walkers, episodes=args.episodes, seed=args.seed,
                            grid=args.grid, study=not args.no_study, workers=args.workers, max_steps=args.max_steps)
@@ -50,6 +58,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"robustness_sweep: interrupted; finished cells are in {args.out / 'cells.jsonl'}, "
               "rerun the same command to compute the rest", file=sys.stderr)
         return 130
+    finally:
+        signal.signal(signal.SIGTERM, previous)
     print(f"{len(result.computed)} cells computed, {result.skipped} already done; results in {result.out}", file=sys.stderr)
     print((result.out / "summary.md").read_text())
     return 0

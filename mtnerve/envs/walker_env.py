@@ -76,8 +76,8 @@ class WalkerEnv(gym.Env):
             raise ValueError("WalkerEnv needs walker= (one of the bundled walkers) or xml_file= (any MJCF body)")
         else:
             name = Path(xml_file).stem
-        if mass_scale <= 0 or strength_scale <= 0:
-            raise ValueError(f"mass_scale and strength_scale must be positive, got {mass_scale}, {strength_scale}")
+        if not all(np.isfinite(x) and x > 0 for x in (mass_scale, strength_scale)):  # inf/nan: a nan episode
+            raise ValueError(f"mass_scale and strength_scale must be positive and finite, got {mass_scale}, {strength_scale}")
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
         if isinstance(termination, dict):
