@@ -23,6 +23,7 @@ import numpy as np
 import torch
 
 from mtnerve.inference import LoadedPolicy, UnsupportedBodyError, load_policy
+from mtnerve.walkers import TerminationRule
 
 __all__ = ["EvalError", "EvalResult", "add_eval_arguments", "evaluate", "make_eval_env", "run_eval"]
 
@@ -45,6 +46,8 @@ class EvalResult:
     deterministic: bool = True
     checkpoint: str = ""
     model: str = ""
+    dt: float = 0.0  # seconds per control step of the env
+    generic: bool = False  # mtnerve/Walker-v0 on an MJCF file with the default rule: no termination but non-finite states
     extra: dict = field(default_factory=dict)
 
     @property
@@ -74,7 +77,7 @@ class EvalResult:
     def to_dict(self) -> dict:
         d = asdict(self)
         d.update(mean_return=self.mean_return, std_return=self.std_return, mean_length=self.mean_length,
-                 mean_distance=self.mean_distance)  # fmt: skip
+                 std_length=self.std_length, mean_distance=self.mean_distance, std_distance=self.std_distance)  # fmt: skip
         return d
 
     def summary(self) -> str:
@@ -86,7 +89,11 @@ class EvalResult:
             f"return:   {self.mean_return:10.2f} ± {self.std_return:.2f}",
             f"length:   {self.mean_length:10.1f} ± {self.std_length:.1f} steps",
             f"distance: {self.mean_distance:10.3f} ± {self.std_distance:.3f} m",
-        ])  # fmt: skip
+        ] + ([
+            f"note: the generic env of an MJCF file (control step {self.dt:g} s; the walkers' is 0.008 s): an episode "
+            "ends only at the time limit or on a non-finite state, so the return is mostly the alive bonus; "
+            "a walker's own termination and costs come with --env mtnerve/Walker-<Name>-v0",
+        ] if self.generic else []))  # fmt: skip
 
 
 def make_eval_env(
@@ -210,6 +217,8 @@ def evaluate(
         deterministic=deterministic,
         checkpoint=policy.path,
         model=policy.model_kind,
+        dt=float(env.unwrapped.dt),
+        generic=xml_file is not None and env.unwrapped.termination == TerminationRule(),
     )
 
 

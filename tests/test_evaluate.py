@@ -98,6 +98,19 @@ def test_nervenet_drives_mjcf_bodies_nobody_in_this_project_wrote(nervenet_run, 
     assert all(isinstance(r, float) for r in got["returns"])
 
 
+def test_eval_of_an_mjcf_file_says_its_env_is_the_generic_one(nervenet_run, capsys):
+    """The same body as a file and as a walker id are different tasks (the file's env has no fall
+    rule): the text output says so, with the file's control step, and the walker's does not."""
+    args = ["--checkpoint", str(nervenet_run), "--episodes", "2", "--max-steps", "20"]
+    assert run_eval(eval_args(*args, "--xml", str(ASSETS / "half_cheetah.xml"))) == 0
+    out = capsys.readouterr().out
+    assert "note: the generic env of an MJCF file (control step 0.04 s" in out  # timestep 0.01, frame skip 4
+    assert run_eval(eval_args(*args, "--env", "mtnerve/Walker-Hopper-v0")) == 0
+    assert "generic env" not in capsys.readouterr().out
+    got = run_json(capsys, *args, "--env", "mtnerve/Walker-Hopper-v0")
+    assert got["dt"] == pytest.approx(0.008) and got["generic"] is False and {"std_length", "std_distance"} <= set(got)
+
+
 def _corrupt(run: Path, tmp_path: Path) -> str:
     """A real checkpoint cut in half, as a full disk or a copy interrupted would leave it."""
     data = load_policy(run).path
