@@ -14,6 +14,7 @@ as well, placed between the joint that moves it and the joints below it.
 from __future__ import annotations
 
 import re
+import warnings
 from dataclasses import dataclass, field
 from functools import cached_property
 from pathlib import Path
@@ -148,6 +149,14 @@ class Morphology:
             if j in actuated:
                 raise fail(f"joint {_label(model, 'joint', j)} is driven by more than one actuator")
             actuated[j] = a
+        servos = [_label(model, "actuator", a) for a in range(model.nu) if not _is_motor(model, a)]
+        if servos:
+            warnings.warn(
+                f"{source}: actuators {', '.join(servos)} are not plain motors (a bias, such as a position or "
+                "velocity servo's, or activation dynamics): a policy's actions drive them as controls in their "
+                "ctrlrange, which for a servo are targets, not torques, and strength_scale scales their gain",
+                stacklevel=3,
+            )
         for j in range(model.njnt):
             if model.jnt_type[j] == mujoco.mjtJoint.mjJNT_BALL:
                 raise fail(f"joint {_label(model, 'joint', j)} is a ball joint, which is not supported")
@@ -363,6 +372,15 @@ class Morphology:
 def _name(model: mujoco.MjModel, kind: str, i: int) -> str:
     obj = getattr(model, kind)(i)
     return obj.name or f"{kind}{i}"
+
+
+def _is_motor(model: mujoco.MjModel, a: int) -> bool:
+    """A plain motor: force = gain · control, with a fixed gain, no bias and no activation dynamics."""
+    return (
+        model.actuator_gaintype[a] == mujoco.mjtGain.mjGAIN_FIXED
+        and model.actuator_biastype[a] == mujoco.mjtBias.mjBIAS_NONE
+        and model.actuator_dyntype[a] == mujoco.mjtDyn.mjDYN_NONE
+    )
 
 
 def _label(model: mujoco.MjModel, kind: str, i: int) -> str:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import re
+import warnings
 import xml.etree.ElementTree as ET
 from pathlib import Path
 
@@ -206,3 +207,13 @@ def test_an_unnamed_joint_is_named_by_its_number_and_body(tmp_path):
     )
     with pytest.raises(MorphologyError, match=r"joint #2 \(unnamed\) of body 'shin' has no actuator"):
         Morphology.from_xml(p)
+
+
+def test_a_servo_actuator_is_accepted_with_a_warning_that_names_it(tmp_path):
+    knee = '<body pos="0 0 -0.3"><joint name="knee" axis="0 1 0"/><geom type="sphere" size="0.1"/></body>'
+    with pytest.warns(UserWarning, match="actuators 'knee_servo' are not plain motors"):
+        m = Morphology.from_xml(_write(tmp_path, knee, actuators='<position name="knee_servo" joint="knee" kp="10"/>'))
+    assert m.act_dim == 1
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        Morphology.from_xml(_write(tmp_path, knee, actuators='<motor name="knee_motor" joint="knee"/>'))
