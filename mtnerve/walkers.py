@@ -24,7 +24,8 @@ class TerminationRule:
 
     Attributes:
         torso_z_range: the root body's height must stay strictly inside ``(low, high)``.
-        max_abs_pitch: ``|pitch|`` (the root hinge about y, radians) must stay below this.
+        max_abs_pitch: ``|pitch|`` (the root hinge about y, radians, from the file's pose: a ``ref``
+            on the hinge is its zero) must stay below this.
         min_site_z: each named site's world height must stay above its bound.
         max_abs_state: every entry of ``concat(qpos, qvel)[2:]`` must stay below this (Hopper's rule).
     """
@@ -66,6 +67,7 @@ def unhealthy_rows(
     site_low = np.array(list(rule.min_site_z.values()), dtype=np.float64)
     z_low, z_high = rule.torso_z_range if rule.torso_z_range is not None else (-np.inf, np.inf)
     max_pitch = rule.max_abs_pitch if (rule.max_abs_pitch is not None and pitch_qpos is not None) else None
+    pitch0 = float(model.qpos0[pitch_qpos]) if max_pitch is not None else 0.0
     max_state = rule.max_abs_state
 
     def unhealthy(qpos: np.ndarray, qvel: np.ndarray, xpos: np.ndarray, site_xpos: np.ndarray) -> np.ndarray:
@@ -76,7 +78,7 @@ def unhealthy_rows(
         z = xpos[:, root_body, 2]
         bad |= ~((z_low < z) & (z < z_high))
         if max_pitch is not None:
-            bad |= np.abs(qpos[:, pitch_qpos]) >= max_pitch
+            bad |= np.abs(qpos[:, pitch_qpos] - pitch0) >= max_pitch
         if len(sites):
             bad |= (site_xpos[:, sites, 2] <= site_low).any(axis=1)
         return bad
@@ -95,6 +97,7 @@ def unhealthy_check(
     site_pairs = [(model.site(name).id, low) for name, low in rule.min_site_z.items()]
     z_low, z_high = rule.torso_z_range if rule.torso_z_range is not None else (-math.inf, math.inf)
     max_pitch = rule.max_abs_pitch if (rule.max_abs_pitch is not None and pitch_qpos is not None) else None
+    pitch0 = float(model.qpos0[pitch_qpos]) if max_pitch is not None else 0.0
     max_state = rule.max_abs_state
     isfinite = math.isfinite
 
@@ -106,7 +109,7 @@ def unhealthy_check(
             return True
         if not (z_low < float(data.xpos[root_body, 2]) < z_high):
             return True
-        if max_pitch is not None and abs(qpos[pitch_qpos]) >= max_pitch:
+        if max_pitch is not None and abs(qpos[pitch_qpos] - pitch0) >= max_pitch:
             return True
         if site_pairs:
             z = data.site_xpos[:, 2].tolist()

@@ -246,6 +246,34 @@ def test_a_saved_state_of_another_body_is_refused():
         wolf.set_state(hopper.get_state())
 
 
+
+def test_a_pitch_rule_counts_from_the_files_pose(tmp_path):
+    """A root hinge with ``ref="10"`` (degrees) starts at qpos 0.17 rad: a pitch bound of 0.05 rad must
+    end its episodes where the plain file's end, in the env and in a WalkerBatch, not at the first step."""
+    from mtnerve.envs.batched import Batch, WalkerBatch
+
+    rule = {"max_abs_pitch": 0.05}
+    plain = _hopper_file(tmp_path, "plain", [])
+    refs = _hopper_file(tmp_path, "refs", HOPPER_VARIANTS["refs"])
+    make = lambda f: gym.make("mtnerve/Walker-v0", xml_file=str(f), reset_noise=0.0, termination=rule, disable_env_checker=True)  # noqa: E731
+    envs = [make(plain), make(refs)]
+    for e in envs:
+        e.reset(seed=0)
+    ends = []
+    for e in envs:
+        rng = np.random.default_rng(3)
+        for t in range(200):
+            if e.step(rng.uniform(-1, 1, 3))[2]:
+                ends.append(t)
+                break
+    assert len(ends) == 2 and ends[0] == ends[1] > 0
+    if Batch is not None:
+        batch = WalkerBatch([make(refs)])
+        batch.reset(seeds=[0])
+        rng = np.random.default_rng(3)
+        terminated = [batch.step(rng.uniform(-1, 1, (1, 3)))[2][0] for _ in range(ends[0] + 1)]
+        assert terminated == [False] * ends[0] + [True]
+
 # ---------------------------------------------------------------------- many envs of one body as one MuJoCo Batch
 def _task_envs(walker, batched, threads=1, n=3, limit=23, **kwargs):
     from mtnerve.ppo.rollout import TaskEnvs
