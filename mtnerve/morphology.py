@@ -157,17 +157,16 @@ class Morphology:
                 "ctrlrange, which for a servo are targets, not torques, and strength_scale scales their gain",
                 stacklevel=3,
             )
-        for j in range(model.njnt):
-            if model.jnt_type[j] == mujoco.mjtJoint.mjJNT_BALL:
-                raise fail(f"joint {_label(model, 'joint', j)} is a ball joint, which is not supported")
-
         root_body = _find_root_body(model, actuated, fail)
         root_joints = [j for j in _body_joints(model, root_body) if j not in actuated]
         root_name = _name(model, "body", root_body)
         for j in range(model.njnt):
             b = int(model.jnt_bodyid[j])
-            # Joints outside the root's subtree belong to other objects of the scene: simulated, not observed.
-            if j not in actuated and b != root_body and _is_descendant(model, b, root_body):
+            if not _is_descendant(model, b, root_body):
+                continue  # another object of the scene (a ball, a target): simulated, not observed
+            if model.jnt_type[j] == mujoco.mjtJoint.mjJNT_BALL:
+                raise fail(f"joint {_label(model, 'joint', j)} is a ball joint, which is not supported")
+            if j not in actuated and b != root_body:
                 raise fail(
                     f"joint {_label(model, 'joint', j)} of body {_name(model, 'body', b)!r} has no actuator; "
                     f"below the root body {root_name!r} every joint must be actuated"

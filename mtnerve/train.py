@@ -153,6 +153,7 @@ def train(
         ckpt = load_checkpoint(ckpt_path)
     elif list_checkpoints(run_dir):
         raise TrainingError(f"{run_dir} already holds a run with checkpoints; continue it with --resume {run_dir}")
+    created = not run_dir.exists()
     run_dir.mkdir(parents=True, exist_ok=True)
 
     random.seed(cfg.train.seed)
@@ -208,12 +209,17 @@ def train(
         if init_from is not None:
             from mtnerve.inference import init_from_checkpoint
 
-            report = init_from_checkpoint(policy, init_from, obs_norm)
+            try:
+                report = init_from_checkpoint(policy, init_from, obs_norm)
+            except Exception:
+                if created and not any(run_dir.iterdir()):
+                    run_dir.rmdir()  # a refused --init-from leaves no run behind
+                raise
             print(
                 f"initialised from {report.path}: {len(report.loaded)} tensors copied, fresh: {report.skipped}",
                 file=sys.stderr,
             )
-        save_config(cfg, run_dir / "config.yaml")  # only now: a refused --init-from leaves no run behind
+        save_config(cfg, run_dir / "config.yaml")
 
     def checkpoint() -> Path:
         state = {

@@ -144,10 +144,13 @@ HOPPER_VARIANTS = {
     "flipped axes": [('axis="1 0 0" limited="false"', 'axis="-1 0 0" limited="false"'),
                      ('axis="0 0 1" limited="false"', 'axis="0 0 -1" limited="false"'),
                      ('type="hinge" axis="0 1 0" limited="false"', 'type="hinge" axis="0 -1 0" limited="false"')],
-    # The torso on a welded mount, and a free ball (no contacts) elsewhere in the scene.
+    # The torso on a welded mount; a free ball and a pendulum on a ball joint (no contacts) elsewhere in the scene.
     "mount and ball": [('<body name="torso" pos="0 0 1.215">', '<body name="mount"><body name="torso" pos="0 0 1.215">'),
                        ("</body>\n  </worldbody>", "</body></body>\n    <body name=\"ball\" pos=\"0 3 1\"><freejoint/>"
-                        "<geom type=\"sphere\" size=\"0.1\" contype=\"0\" conaffinity=\"0\"/></body>\n  </worldbody>")],
+                        "<geom type=\"sphere\" size=\"0.1\" contype=\"0\" conaffinity=\"0\"/></body>\n"
+                        "    <body name=\"pendulum\" pos=\"0 -3 1\"><joint type=\"ball\"/>"
+                        "<geom type=\"capsule\" fromto=\"0 0 0 0 0 -0.3\" size=\"0.05\" contype=\"0\" conaffinity=\"0\"/></body>\n"
+                        "  </worldbody>")],
 }  # fmt: skip
 
 

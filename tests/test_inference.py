@@ -176,4 +176,4 @@ def test_init_from_that_would_copy_nothing_is_refused_and_leaves_no_run(trained,
     cfg = one_env_config("mlp", walkers=("HalfHumanoid",), total_steps=64, seed=1)
     with pytest.raises(CheckpointError, match="--init-from would copy nothing"):
         train(cfg, tmp_path / "fine", init_from=run)
-    assert not (tmp_path / "fine" / "config.yaml").exists()
+    assert not (tmp_path / "fine").exists()

@@ -10,6 +10,11 @@ if [ ! -x "$VENV/bin/python" ]; then
 fi
 PY="$VENV/bin/python"
 if ! "$PY" -c "import torch" 2>/dev/null; then
-    "$PY" -m pip install -q "torch==2.13.0"
+    # PyTorch's CPU index holds the CPU build for any machine (PyPI's Linux torch is the CUDA one); a local
+    # wheel that pip's find-links offer is taken as well. Without that index, the default one.
+    if ! "$PY" -m pip install -q --retries 1 --timeout 30 "torch==2.13.0" --index-url https://download.pytorch.org/whl/cpu; then
+        echo "setup_env: PyTorch's CPU index is unreachable; installing torch 2.13.0 from the default index" >&2
+        "$PY" -m pip install -q "torch==2.13.0"
+    fi
 fi
 "$PY" -m pip install -q -e ".[dev]"
