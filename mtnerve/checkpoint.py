@@ -161,6 +161,13 @@ def check_compatible(ckpt: dict[str, Any], cfg: Config, bodies) -> None:
     if diff:
         pairs = ", ".join(f"model.{k}: checkpoint {saved_model.get(k)!r} vs config {now_model.get(k)!r}" for k in diff)
         raise CheckpointError(f"{where}: the checkpoint was written for another model ({pairs})")
+    # What the saved normalisers, reward scaler and env states are shaped by, besides the bodies.
+    saved, now = ckpt["config"], cfg.to_dict()
+    fixed = [("env", "envs_per_walker"), ("ppo", "norm_obs"), ("ppo", "norm_reward")]
+    changed = [(f"{a}.{b}", saved.get(a, {}).get(b), now[a][b]) for a, b in fixed if saved.get(a, {}).get(b) != now[a][b]]
+    if changed:
+        pairs = ", ".join(f"{k}: checkpoint {x!r} vs config {y!r}" for k, x, y in changed)
+        raise CheckpointError(f"{where}: the run cannot continue with {pairs}; its saved state was made for the checkpoint's")
     saved_bodies = [{k: v for k, v in b.items() if k != "source"} for b in ckpt["bodies"]]
     now_bodies = _describe_bodies(bodies)
     if saved_bodies != now_bodies:

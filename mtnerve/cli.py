@@ -43,6 +43,7 @@ def _add_train(sub: argparse._SubParsersAction) -> None:
 def _run_train(args: argparse.Namespace) -> int:
     from mtnerve.checkpoint import CheckpointError
     from mtnerve.config import load_config
+    from mtnerve.morphology import MorphologyError
     from mtnerve.train import TrainingError, resume_config, train
 
     overrides = list(args.overrides)
@@ -61,9 +62,9 @@ def _run_train(args: argparse.Namespace) -> int:
             run_dir = args.run_dir or RUNS_DIR / f"{args.config.stem}-{time.strftime('%Y%m%d-%H%M%S')}"
         print(f"run dir: {run_dir}", file=sys.stderr)
         result = train(cfg, run_dir, resume=args.resume is not None, init_from=args.init_from)
-    except (ConfigError, CheckpointError, TrainingError) as exc:
+    except (ConfigError, CheckpointError, TrainingError, MorphologyError) as exc:
         print(f"mtnerve train: error: {exc}", file=sys.stderr)
-        return 2 if isinstance(exc, ConfigError) else 1
+        return 2 if isinstance(exc, ConfigError | MorphologyError) else 1
     print(f"done: {result.global_step} env steps in {result.iteration} iterations; run dir {result.run_dir}", file=sys.stderr)
     return 0
 

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import os
 import re
 import types
 import typing
@@ -380,6 +381,9 @@ def config_from_dict(data: dict[str, Any] | None, overrides: list[str] | None = 
     data = apply_overrides(data or {}, overrides or [])
     cfg = _build(Config, data, "")
     _check_values(cfg)
+    # Absolute (not resolved: a symlink keeps its name, which names the body), so a run's saved config,
+    # checkpoints and `mtnerve eval` work from any directory.
+    cfg.env.xml_files = [os.path.abspath(x) for x in cfg.env.xml_files]
     return cfg
 
 
@@ -406,9 +410,15 @@ def load_config(path: str | Path, overrides: list[str] | None = None) -> Config:
 
 
 def save_config(cfg: Config, path: str | Path) -> None:
-    """Write the resolved config as YAML (readable back with :func:`load_config`)."""
-    with open(path, "w") as f:
+    """Write the resolved config as YAML (readable back with :func:`load_config`), atomically: a kill
+    mid-write leaves the old file, never a torn or empty one."""
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.tmp.{os.getpid()}")
+    with open(tmp, "w") as f:
         yaml.safe_dump(_yaml_safe(cfg.to_dict()), f, sort_keys=False)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
 
 
 __all__ = [

@@ -257,6 +257,7 @@ def run_eval(args: argparse.Namespace) -> int:
     """``mtnerve eval``: print mean ± std return, length and distance. 0 on success, 2 (message on
     stderr, no traceback) for a checkpoint, env or body that cannot be used."""
     from mtnerve.checkpoint import CheckpointError
+    from mtnerve.config import ConfigError
     from mtnerve.morphology import MorphologyError
 
     threads = torch.get_num_threads()
@@ -274,7 +275,7 @@ def run_eval(args: argparse.Namespace) -> int:
             deterministic=not args.stochastic,
             max_steps=args.max_steps,
         )
-    except (CheckpointError, EvalError, MorphologyError, UnsupportedBodyError) as exc:
+    except (CheckpointError, ConfigError, EvalError, MorphologyError, UnsupportedBodyError) as exc:
         print(f"mtnerve eval: error: {exc}", file=sys.stderr)
         return 2
     finally:

@@ -38,7 +38,7 @@ from mtnerve.checkpoint import (
     save_checkpoint,
     set_rng_state,
 )
-from mtnerve.config import Config, load_config, save_config
+from mtnerve.config import Config, config_from_dict, load_config, save_config
 from mtnerve.models import build_model
 from mtnerve.ppo.buffer import RolloutBuffer
 from mtnerve.ppo.gae import compute_gae
@@ -113,16 +113,23 @@ def _wandb_run(cfg: Config, run_dir: Path):
     id_file = run_dir / "wandb_id.txt"
     run_id = id_file.read_text().strip() if id_file.exists() else secrets.token_hex(4)
     id_file.write_text(run_id)
-    return wandb.init(
-        project=cfg.wandb.project,
-        entity=cfg.wandb.entity,
-        name=cfg.wandb.name or run_dir.name,
-        id=run_id,
-        resume="allow",
-        mode=mode,
-        dir=str(run_dir),
-        config=cfg.to_dict(),
-    )
+    try:
+        return wandb.init(
+            project=cfg.wandb.project,
+            entity=cfg.wandb.entity,
+            name=cfg.wandb.name or run_dir.name,
+            id=run_id,
+            resume="allow",
+            mode=mode,
+            dir=str(run_dir),
+            config=cfg.to_dict(),
+        )
+    except Exception as exc:  # noqa: BLE001 -- no API key, no network, a refused login: all say the same
+        raise TrainingError(
+            f"wandb could not start in mode {mode!r} ({type(exc).__name__}: {str(exc).strip()}); "
+            "WANDB_MODE=offline logs without an account or network (sync later with `wandb sync`), "
+            "WANDB_MODE=disabled turns wandb off"
+        ) from None
 
 
 # ---------------------------------------------------------------------- the loop
@@ -186,7 +193,6 @@ def train(
     metrics = MetricsLog(run_dir / "metrics.jsonl")
     if ckpt is not None:
         check_compatible(ckpt, cfg, morphs)
-        save_config(cfg, run_dir / "config.yaml")  # only now: a refused resume leaves the run as it was
         load_policy_state(policy, ckpt)
         updater.load_state_dict(ckpt["updater"])
         if obs_norm is not None:
@@ -199,6 +205,7 @@ def train(
         for dw, saved in zip(distance_windows, ckpt.get("episode_distances", [[] for _ in names])):
             dw.extend(saved)
         iteration, global_step = int(ckpt["iteration"]), int(ckpt["global_step"])
+        save_config(cfg, run_dir / "config.yaml")  # only now: a refused resume leaves the run as it was
         metrics.truncate_after(global_step)
         if global_step >= total_steps:
             print(f"mtnerve: the run already has {global_step} env steps, train.total_steps is "
@@ -333,6 +340,12 @@ def train(
 def resume_config(run_dir: str | Path, overrides: list[str] | None = None) -> Config:
     """The config of an existing run (its ``config.yaml``), with optional overrides (e.g. a longer ``train.total_steps``)."""
     path = Path(run_dir) / "config.yaml"
-    if not path.is_file():
-        raise CheckpointError(f"{run_dir}: not a run directory (no config.yaml)")
-    return load_config(path, overrides)
+    if path.is_file() and path.read_text().strip():
+        return load_config(path, overrides)
+    # No config.yaml, or an empty one (deleted, or cut by a full disk): the newest checkpoint holds the
+    # run's config. Falling back to the built-in defaults would train another run under this one's name.
+    ckpt_path = latest_checkpoint(run_dir)
+    if ckpt_path is None:
+        raise CheckpointError(f"{run_dir}: not a run directory (no config.yaml and no checkpoint)")
+    print(f"mtnerve: {path} is missing or empty; resuming with the config saved in {ckpt_path}", file=sys.stderr)
+    return config_from_dict(load_checkpoint(ckpt_path)["config"], overrides)

@@ -6,6 +6,7 @@ import pytest
 import yaml
 
 from mtnerve.config import Config, ConfigError, config_from_dict, load_config, save_config
+from mtnerve.walkers import WALKER_SPECS
 
 CONFIGS = sorted((Path(__file__).resolve().parent.parent / "configs").glob("*.yaml"))
 
@@ -111,3 +112,14 @@ def test_saved_config_loads_back_equal(tmp_path):
     cfg = config_from_dict({}, ["ppo.lr=1e-4", "env.walkers=[Hopper, Wolf]", "model.mlp_layers=[32, 32]"])
     save_config(cfg, tmp_path / "config.yaml")
     assert load_config(tmp_path / "config.yaml") == cfg
+
+
+def test_mjcf_paths_are_stored_absolute_so_a_run_works_from_any_directory(tmp_path, monkeypatch):
+    body = tmp_path / "bodies" / "hopper_copy.xml"
+    body.parent.mkdir()
+    body.write_text(Path(WALKER_SPECS["Hopper"].xml_path).read_text())
+    monkeypatch.chdir(tmp_path)
+    cfg = config_from_dict({"env": {"walkers": [], "xml_files": ["bodies/hopper_copy.xml"]}})
+    assert cfg.env.xml_files == [str(body)]
+    monkeypatch.chdir("/")
+    assert config_from_dict(cfg.to_dict()) == cfg  # the saved config reads back from elsewhere

@@ -96,16 +96,32 @@ def test_a_finished_run_extended_after_a_short_last_iteration_ends_at_the_new_to
     assert load_checkpoint(run)["global_step"] == 400
 
 
-def test_a_refused_resume_leaves_the_run_as_it_was(tmp_path):
-    """A resume whose overrides do not fit the checkpoint is refused, and the run's config.yaml is not
-    rewritten with them (a plain resume afterwards must still work)."""
+@pytest.mark.parametrize("override", ["model.hidden=32", "env.envs_per_walker=3", "ppo.norm_obs=false", "ppo.norm_reward=false"])
+def test_a_refused_resume_leaves_the_run_as_it_was(tmp_path, override):
+    """A resume whose overrides do not fit the checkpoint (another model, or another env count or
+    normalisation than its saved normalisers, reward scaler and env states were made for) is refused
+    naming the key, and the run's config.yaml is not rewritten with them (a plain resume afterwards
+    must still work)."""
     run = tmp_path / "run"
     train(tiny_config(total_steps=256), run)
     saved = (run / "config.yaml").read_text()
-    with pytest.raises(CheckpointError, match="model.hidden"):
-        train(resume_config(run, ["model.hidden=32", "train.total_steps=384"]), run, resume=True)
+    with pytest.raises(CheckpointError, match=override.split("=")[0].replace(".", r"\.")):
+        train(resume_config(run, [override, "train.total_steps=384"]), run, resume=True)
     assert (run / "config.yaml").read_text() == saved
     assert train(resume_config(run, ["train.total_steps=384"]), run, resume=True).global_step == 384
+
+
+def test_a_run_whose_config_file_was_emptied_resumes_with_the_checkpoints_config(tmp_path, capsys):
+    """An empty config.yaml (a full disk, a kill in an old non-atomic write) must not resume with the
+    built-in defaults under this run's name: the newest checkpoint holds the run's config."""
+    run = tmp_path / "run"
+    train(tiny_config(total_steps=256), run)
+    want = resume_config(run)
+    (run / "config.yaml").write_text("")
+    assert resume_config(run) == want
+    assert "missing or empty; resuming with the config saved in" in capsys.readouterr().err
+    (run / "config.yaml").unlink()
+    assert resume_config(run, ["train.total_steps=384"]).train.total_steps == 384
 
 
 def test_run_killed_with_sigkill_resumes_and_ends_at_the_same_total(tmp_path):
@@ -265,3 +281,25 @@ def test_progress_bar_labels_stay_distinct():
     mine = ["Hopper", "my_robot_a", "my_robot_b"]
     labels = bar_names(mine)
     assert list(labels.values()) == mine and len(set(labels.values())) == len(mine)
+
+
+def test_cli_refuses_an_mjcf_body_it_cannot_train_without_a_traceback(tmp_path, capsys):
+    import gymnasium
+
+    reacher = Path(gymnasium.__file__).parent / "envs/mujoco/assets/reacher.xml"
+    config = tmp_path / "tiny.yaml"
+    save_config(tiny_config(), config)
+    argv = ["train", "--config", str(config), "--run-dir", str(tmp_path / "run"), f"env.xml_files=[{reacher}]"]
+    assert cli.main(argv) == 2
+    err = capsys.readouterr().err
+    assert "mtnerve train: error:" in err and "reacher.xml" in err and "Traceback" not in err
+
+
+def test_wandb_that_cannot_start_online_is_a_clear_error(tmp_path, monkeypatch):
+    """Online mode without an API key fails at once with a hint to the modes that need none."""
+    monkeypatch.delenv("WANDB_API_KEY", raising=False)
+    monkeypatch.setenv("HOME", str(tmp_path))  # no ~/.netrc key
+    monkeypatch.setenv("WANDB_CONFIG_DIR", str(tmp_path / "wandb-config"))
+    cfg = tiny_config("wandb.mode=online")
+    with pytest.raises(TrainingError, match="wandb could not start in mode 'online'.*WANDB_MODE=offline"):
+        train(cfg, tmp_path / "run")
