@@ -90,6 +90,9 @@ def save_checkpoint(state: dict[str, Any], run_dir: str | Path, iteration: int, 
     atomic_write_bytes(path, lambda f: torch.save(state, f))
     for old in list_checkpoints(run_dir)[:-keep]:
         old.unlink(missing_ok=True)
+    for torn in path.parent.glob(".ckpt_*.pt.tmp.*"):  # left by a process killed mid-write
+        if not torn.name.endswith(f".tmp.{os.getpid()}"):
+            torn.unlink(missing_ok=True)
     return path
 
 

@@ -85,7 +85,8 @@ class EvalResult:
         mode = "deterministic" if self.deterministic else "stochastic"
         return "\n".join([
             f"env: {self.env} (mass x{self.mass_scale:g}, strength x{self.strength_scale:g}); "
-            f"{n} episodes, seeds {self.seeds[0]}..{self.seeds[-1]}, {mode} actions",
+            f"{n} episode{'s' if n != 1 else ''}, seed{'s' if n != 1 else ''} "
+            f"{self.seeds[0]}{f'..{self.seeds[-1]}' if n != 1 else ''}, {mode} actions",
             f"return:   {self.mean_return:10.2f} ± {self.std_return:.2f}",
             f"length:   {self.mean_length:10.1f} ± {self.std_length:.1f} steps",
             f"distance: {self.mean_distance:10.3f} ± {self.std_distance:.3f} m",

@@ -258,7 +258,7 @@ def run_sweep(
 
     result.rows = results_table([done[c.key] for c in cells], grid, study)
     write_results_csv(result.rows, out / "results.csv")
-    (out / "summary.md").write_text(summary_markdown(result.rows, episodes, seed))
+    (out / "summary.md").write_text(summary_markdown(result.rows, episodes, seed, max_steps))
     if plots:
         plot_sweep(result.rows, out / "robustness.png")
     return result
@@ -309,7 +309,7 @@ def study_ratios(rows: Sequence[dict]) -> dict[tuple[str, str], dict[str, float]
     return {k: {w: float(np.mean(v)) for w, v in ws.items()} for k, ws in acc.items()}
 
 
-def summary_markdown(rows: Sequence[dict], episodes: int, seed: int) -> str:
+def summary_markdown(rows: Sequence[dict], episodes: int, seed: int, max_steps: int | None = None) -> str:
     """The paper's form: perturbed ÷ original return, averaged over the study's five levels, per walker and on average."""
     table = study_ratios(rows)
     walkers = sorted({r["walker"] for r in rows})
@@ -323,6 +323,8 @@ def summary_markdown(rows: Sequence[dict], episodes: int, seed: int) -> str:
         "symmetric grid; `robustness.png` plots them.",
         "",
     ]
+    if max_steps is not None:
+        lines += [f"**Episodes cut at {max_steps} steps** (`--max-steps`): a quick look, not the study's measure.", ""]
     for kind in KINDS:
         lines += [f"## {kind}", "", "| model | " + " | ".join(walkers) + " | average |",
                   "|---" * (len(walkers) + 2) + "|"]  # fmt: skip

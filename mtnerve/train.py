@@ -156,7 +156,10 @@ def train(
     if resume:
         ckpt_path = latest_checkpoint(run_dir)
         if ckpt_path is None:
-            raise CheckpointError(f"{run_dir}: nothing to resume, no checkpoint in {run_dir / 'checkpoints'}")
+            raise CheckpointError(
+                f"{run_dir}: nothing to resume, no checkpoint in {run_dir / 'checkpoints'} (a run stopped before "
+                "its first checkpoint, every train.checkpoint_every iterations, kept nothing: start it again from its config)"
+            )
         ckpt = load_checkpoint(ckpt_path)
     elif list_checkpoints(run_dir):
         raise TrainingError(f"{run_dir} already holds a run with checkpoints; continue it with --resume {run_dir}")
@@ -189,6 +192,7 @@ def train(
     steps_per_env_total = math.ceil(cfg.train.total_steps / E)
     total_steps = steps_per_env_total * E  # rounded up to whole control steps of every env
     iteration, global_step = 0, 0
+    seconds_before = 0.0  # training time of earlier sessions of a resumed run
 
     metrics = MetricsLog(run_dir / "metrics.jsonl")
     if ckpt is not None:
@@ -205,6 +209,7 @@ def train(
         for dw, saved in zip(distance_windows, ckpt.get("episode_distances", [[] for _ in names])):
             dw.extend(saved)
         iteration, global_step = int(ckpt["iteration"]), int(ckpt["global_step"])
+        seconds_before = float(ckpt.get("train_seconds", 0.0))
         save_config(cfg, run_dir / "config.yaml")  # only now: a refused resume leaves the run as it was
         metrics.truncate_after(global_step)
         if global_step >= total_steps:
@@ -243,6 +248,7 @@ def train(
             "episode_lengths": [list(w) for w in length_windows],
             "episode_distances": [list(w) for w in distance_windows],
             "envs": [task.state_dict() for task in tasks],
+            "train_seconds": seconds_before + (time.perf_counter() - start_time),
         }
         return save_checkpoint(state, run_dir, iteration, cfg.train.keep_checkpoints)
 
@@ -317,7 +323,7 @@ def train(
             row["time/env_s"] = times.env_s
             row["time/policy_s"] = times.policy_s
             row["time/update_s"] = update_s
-            row["time/total_s"] = time.perf_counter() - start_time
+            row["time/total_s"] = seconds_before + (time.perf_counter() - start_time)  # over all sessions of the run
             metrics.append(row)
             if wb is not None:
                 wb.log({k: v for k, v in row.items() if v is not None}, step=global_step)

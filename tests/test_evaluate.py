@@ -105,6 +105,9 @@ def test_eval_of_an_mjcf_file_says_its_env_is_the_generic_one(nervenet_run, caps
     assert run_eval(eval_args(*args, "--xml", str(ASSETS / "half_cheetah.xml"))) == 0
     out = capsys.readouterr().out
     assert "note: the generic env of an MJCF file (control step 0.04 s" in out  # timestep 0.01, frame skip 4
+    assert "2 episodes, seeds 0..1," in out
+    assert run_eval(eval_args(*args[:2], "--episodes", "1", "--max-steps", "5", "--env", "mtnerve/Walker-Hopper-v0")) == 0
+    assert "1 episode, seed 0," in capsys.readouterr().out
     assert run_eval(eval_args(*args, "--env", "mtnerve/Walker-Hopper-v0")) == 0
     assert "generic env" not in capsys.readouterr().out
     got = run_json(capsys, *args, "--env", "mtnerve/Walker-Hopper-v0")

@@ -48,6 +48,7 @@ def test_sweep_writes_tables_and_ratio_at_factor_one_is_one(ckpt, tmp_path):
     assert {float(r["factor"]) for r in rows if r["kind"] == "mass"} == set(factors_for("Hopper", "mass", (0.5, 1.0, 1.5)))
     summary = (tmp_path / "summary.md").read_text()
     assert "## mass" in summary and "## strength" in summary and "nervenet (" in summary and "Hopper" in summary
+    assert "Episodes cut at 15 steps" in summary  # SMALL's max_steps: the summary says its ratios are a quick look
     assert (tmp_path / "robustness.png").stat().st_size > 1000
     # one cell per distinct (mass, strength) env: the unperturbed body is evaluated once
     assert len(res.computed) == len(factors_for("Hopper", "mass", (0.5, 1.0, 1.5))) + len(

@@ -71,9 +71,15 @@ def test_stopped_run_resumes_to_the_requested_total_with_continuous_metrics(tmp_
     train(cfg, run, max_iterations=3)  # checkpoint at iteration 2, metrics row 3 is past it
     assert load_checkpoint(run)["iteration"] == 2
     assert len(read_metrics(run)) == 3
+    torn = run / "checkpoints" / ".ckpt_0000003.pt.tmp.999999"  # what a kill in the middle of a write leaves
+    torn.write_bytes(b"half a checkpoint")
     result = train(resume_config(run), run, resume=True)
     assert result.global_step == 512
-    assert_continuous(read_metrics(run), 512)
+    rows = read_metrics(run)
+    assert_continuous(rows, 512)
+    # the run's training time counts on from the checkpoint's, not from 0 again
+    assert all(b["time/total_s"] > a["time/total_s"] for a, b in zip(rows, rows[1:]))
+    assert not torn.exists()
 
 
 def test_resuming_a_finished_run_with_a_smaller_total_says_so_and_changes_nothing(tmp_path, capsys):
