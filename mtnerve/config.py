@@ -14,13 +14,14 @@ import os
 import re
 import types
 import typing
+import warnings
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
 import yaml
 
-from mtnerve.models.config import LAYER_LISTS, MODEL_CHOICES, MODEL_KINDS, ModelConfig
+from mtnerve.models.config import LAYER_LISTS, MODEL_CHOICES, MODEL_KINDS, ModelConfig, ignored_options
 from mtnerve.walkers import WALKERS
 
 
@@ -381,6 +382,16 @@ def config_from_dict(data: dict[str, Any] | None, overrides: list[str] | None = 
     data = apply_overrides(data or {}, overrides or [])
     cfg = _build(Config, data, "")
     _check_values(cfg)
+    unused = ignored_options(cfg.model)
+    if unused:
+        warnings.warn(
+            f"model.{', model.'.join(unused)} {'has' if len(unused) == 1 else 'have'} no effect with "
+            f"model.kind={cfg.model.kind!r}" + (f", model.value={cfg.model.value!r}" if "value_readout" in unused else "")
+            + (f", model.message={cfg.model.message!r}" if cfg.model.message != "mlp" else "")
+            + ": the run trains the same model as without "
+            + ("it" if len(unused) == 1 else "them"),
+            stacklevel=2,
+        )
     # Absolute (not resolved: a symlink keeps its name, which names the body), so a run's saved config,
     # checkpoints and `mtnerve eval` work from any directory.
     cfg.env.xml_files = [os.path.abspath(x) for x in cfg.env.xml_files]

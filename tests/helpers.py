@@ -12,16 +12,24 @@ import torch
 
 from mtnerve.config import Config, config_from_dict
 from mtnerve.envs.batched import Batch
+from mtnerve.models.config import MLP_KINDS
 
 # mujoco.batch came with MuJoCo 4; on MuJoCo 3 the rollout steps its envs one by one (same numbers).
 needs_batch = pytest.mark.skipif(Batch is None, reason=f"mujoco {mujoco.__version__} has no mujoco.batch (MuJoCo 4 has)")
 
 
+def small_model(kind: str) -> dict:
+    """Small sizes for ``kind``: only the options its model reads (others would warn that they do nothing)."""
+    if kind in MLP_KINDS:
+        return {"kind": kind, "mlp_layers": [16, 16]}
+    return {"kind": kind, "hidden": 16, "propagation_steps": 1 if kind == "treenet" else 2, "value_layers": [16, 16],
+            "output_layers": [16]}  # fmt: skip
+
+
 def tiny_config(*overrides: str, kind: str = "nervenet", total_steps: int = 512) -> Config:
     """Two bodies (Hopper, Wolf), 2 envs each, 32 steps per env (one iteration = 128 env steps), wandb off."""
     base = {
-        "model": {"kind": kind, "hidden": 16, "propagation_steps": 2, "mlp_layers": [16, 16], "value_layers": [16, 16],
-                  "output_layers": [16]},
+        "model": small_model(kind),
         "env": {"walkers": ["Hopper", "Wolf"], "envs_per_walker": 2},
         "ppo": {"steps_per_env": 32, "epochs": 2, "minibatch_size": 64},
         "train": {"total_steps": total_steps, "checkpoint_every": 1, "keep_checkpoints": 2, "progress": False,
@@ -35,8 +43,7 @@ def one_env_config(kind: str = "nervenet", walkers: tuple[str, ...] = ("Hopper",
                    seed: int = 1) -> Config:
     """One env per walker, 32-step iterations with one epoch: checkpoints for loading and evaluation tests."""
     return config_from_dict({
-        "model": {"kind": kind, "hidden": 16, "propagation_steps": 2, "mlp_layers": [16, 16],
-                  "value_layers": [16, 16], "output_layers": [16]},
+        "model": small_model(kind),
         "env": {"walkers": list(walkers), "envs_per_walker": 1},
         "ppo": {"steps_per_env": 32, "epochs": 1, "minibatch_size": 32},
         "train": {"total_steps": total_steps, "checkpoint_every": 1, "progress": False, "seed": seed},

@@ -109,7 +109,7 @@ def test_load_config_names_the_file_and_key(tmp_path):
 
 
 def test_saved_config_loads_back_equal(tmp_path):
-    cfg = config_from_dict({}, ["ppo.lr=1e-4", "env.walkers=[Hopper, Wolf]", "model.mlp_layers=[32, 32]"])
+    cfg = config_from_dict({}, ["ppo.lr=1e-4", "env.walkers=[Hopper, Wolf]", "model.output_layers=[32, 32]"])
     save_config(cfg, tmp_path / "config.yaml")
     assert load_config(tmp_path / "config.yaml") == cfg
 
@@ -123,3 +123,21 @@ def test_mjcf_paths_are_stored_absolute_so_a_run_works_from_any_directory(tmp_pa
     assert cfg.env.xml_files == [str(body)]
     monkeypatch.chdir("/")
     assert config_from_dict(cfg.to_dict()) == cfg  # the saved config reads back from elsewhere
+
+
+def test_options_the_model_does_not_read_warn_and_shipped_configs_do_not():
+    """``model.hidden`` of an MLP, TreeNet's step count, a value readout under value="mlp": accepted
+    (old configs keep working) but said to do nothing, since the run trains the same model without them."""
+    import warnings
+
+    with pytest.warns(UserWarning, match=r"model.body_nodes, model.hidden have no effect with model.kind='mlp'"):
+        config_from_dict({"model": {"kind": "mlp", "hidden": 32, "body_nodes": True}})
+    with pytest.warns(UserWarning, match=r"model.value_readout has no effect with model.kind='nervenet', model.value='mlp'"):
+        config_from_dict({"model": {"value_readout": "pool"}})
+    with pytest.warns(UserWarning, match=r"model.propagation_steps has no effect with model.kind='treenet'"):
+        config_from_dict({"model": {"kind": "treenet", "propagation_steps": 3}})
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        config_from_dict({"model": {"value": "gnn", "value_readout": "pool", "hidden": 32}})
+        for path in sorted(Path(__file__).resolve().parent.parent.glob("configs/*.yaml")):
+            load_config(path)

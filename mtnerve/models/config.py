@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 
 MODEL_KINDS = ("nervenet", "treenet", "mlp", "mlp_sharing", "mlp_aggregation")
 # The allowed values of the graph models' options (the config's checks and the models' share them).
@@ -16,6 +16,10 @@ MODEL_CHOICES = {
     "value_readout": ("root", "pool"),
 }
 LAYER_LISTS = ("message_layers", "input_layers", "output_layers", "value_layers", "mlp_layers")
+MLP_KINDS = ("mlp", "mlp_sharing", "mlp_aggregation")
+# What the graph models read and the MLP baselines do not (their value networks use mlp_layers).
+GRAPH_OPTIONS = ("hidden", "propagation_steps", "message", "message_layers", "aggregation", "update", "input_layers",
+                 "output", "output_layers", "log_std", "value", "value_readout", "value_layers", "body_nodes")  # fmt: skip
 
 
 @dataclass
@@ -67,3 +71,22 @@ class ModelConfig:
     value_layers: list[int] = field(default_factory=lambda: [64, 64])
     mlp_layers: list[int] = field(default_factory=lambda: [64, 64])
     body_nodes: bool = False
+
+
+def ignored_options(cfg: ModelConfig) -> list[str]:
+    """The options ``cfg`` sets away from their defaults that its model does not read (``hidden`` of an
+    MLP baseline, TreeNet's ``propagation_steps``, ``value_readout`` under ``value="mlp"``, ...): a
+    config that changes one of them trains the same model as without it."""
+    default = ModelConfig()
+    changed = {f.name for f in fields(ModelConfig) if getattr(cfg, f.name) != getattr(default, f.name)}
+    if cfg.kind in MLP_KINDS:
+        unused = set(GRAPH_OPTIONS)
+    else:
+        unused = {"mlp_layers"}
+        if cfg.kind == "treenet" and cfg.propagation_steps != 1:  # TreeNet runs one step (its configs say 1)
+            unused.add("propagation_steps")
+        if cfg.value not in ("gnn", "shared"):
+            unused.add("value_readout")
+        if cfg.message == "attention":  # one attention layer per edge type: no message MLP, its own weighting
+            unused |= {"aggregation", "message_layers"}
+    return sorted(changed & unused)
