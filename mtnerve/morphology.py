@@ -279,8 +279,23 @@ class Morphology:
     @cached_property
     def obs_is_raw_state(self) -> bool:
         """True when the observation is the state entries as they are (no ``ref`` offsets, no
-        negative root axes: every walker of this project), so environments may skip the transform."""
+        negative root axes: every walker of this project), so :meth:`observe` skips the transform."""
         return not self.obs_offset.any() and bool((self.obs_sign == 1.0).all())
+
+    @cached_property
+    def _obs_bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        return np.where(self.obs_is_vel, -QVEL_CLIP, -np.inf), np.where(self.obs_is_vel, QVEL_CLIP, np.inf)
+
+    def observe(self, state: np.ndarray) -> np.ndarray:
+        """States ``concat(qpos, qvel)`` ``(..., nq + nv)`` → float32 observations ``(..., obs_dim)``:
+        ``obs_sign * (state[obs_state_index] - obs_offset)``, velocities clipped to ±QVEL_CLIP. The
+        one definition the single env and the batch of envs share."""
+        obs = state[..., self.obs_state_index]
+        if not self.obs_is_raw_state:  # positions from the file's pose, root axes along the world's
+            obs = self.obs_sign * (obs - self.obs_offset)
+        low, high = self._obs_bounds
+        np.clip(obs, low, high, out=obs)
+        return obs.astype(np.float32)
 
     @cached_property
     def local_index(self) -> np.ndarray:

@@ -30,7 +30,6 @@ except ImportError:  # pragma: no cover - the pinned environment has it
     Batch = None
 
 from mtnerve.envs.walker_env import WalkerEnv
-from mtnerve.morphology import QVEL_CLIP
 from mtnerve.walkers import unhealthy_rows
 
 # Wrappers that change nothing the batch computes: gym.make adds them (the checker is off in training).
@@ -107,9 +106,6 @@ class WalkerBatch:
         self.reset_noise, self.reset_noise_kind = first.reset_noise, first.reset_noise_kind
         self.x_col, self.x_sign = m.root_x_qpos, m.root_x_sign
         self.morphology = m
-        self.state_index = m.obs_state_index
-        self.obs_low = np.where(m.obs_is_vel, -QVEL_CLIP, -np.inf)
-        self.obs_high = np.where(m.obs_is_vel, QVEL_CLIP, np.inf)
         self.init_qpos, self.init_qvel = first.init_qpos, first.init_qvel
         self._unhealthy = unhealthy_rows(first.termination, first.model, m.nodes[0].body_id, m.pitch_qpos)
         self.x_start = np.zeros(self.n)
@@ -119,11 +115,7 @@ class WalkerBatch:
     # ------------------------------------------------------------------ the env step, n at a time
     def _observe(self) -> np.ndarray:
         """Every simulation's observation ``(n, obs_dim)`` float32, as ``WalkerEnv._obs``."""
-        state = np.concatenate([self.qpos, self.qvel], axis=1)[:, self.state_index]
-        if not self.morphology.obs_is_raw_state:
-            state = self.morphology.obs_sign * (state - self.morphology.obs_offset)
-        np.clip(state, self.obs_low, self.obs_high, out=state)
-        return state.astype(np.float32)
+        return self.morphology.observe(np.concatenate([self.qpos, self.qvel], axis=1))
 
     def reset(self, seeds: Sequence[int | None] | None = None, ids: np.ndarray | None = None) -> np.ndarray:
         """Reset simulations ``ids`` (default all) as ``env.reset(seed=...)`` does, each drawing its

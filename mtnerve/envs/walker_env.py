@@ -20,7 +20,7 @@ import mujoco
 import numpy as np
 import torch
 
-from mtnerve.morphology import QVEL_CLIP, Morphology, MorphologyError, compile_mjcf
+from mtnerve.morphology import Morphology, MorphologyError, compile_mjcf
 from mtnerve.walkers import WALKER_SPECS, TerminationRule, unhealthy_check
 
 
@@ -105,11 +105,6 @@ class WalkerEnv(gym.Env):
 
         self.dt = self.model.opt.timestep * self.frame_skip
         self._root_body = self.morphology.nodes[0].body_id
-        self._state_index = self.morphology.obs_state_index
-        self._affine = not self.morphology.obs_is_raw_state
-        is_vel = self.morphology.obs_is_vel
-        self._obs_low = np.where(is_vel, -QVEL_CLIP, -np.inf)
-        self._obs_high = np.where(is_vel, QVEL_CLIP, np.inf)
         self.init_qpos = self.model.qpos0.copy()
         self.init_qvel = np.zeros(self.model.nv)
         self._x_start = 0.0
@@ -142,12 +137,7 @@ class WalkerEnv(gym.Env):
         return float(self.model.body_mass.sum())
 
     def _obs(self) -> np.ndarray:
-        state = np.concatenate([self.data.qpos, self.data.qvel])
-        obs = state[self._state_index]
-        if self._affine:  # positions from the file's pose, root axes along the world's (Morphology.obs_offset)
-            obs = self.morphology.obs_sign * (obs - self.morphology.obs_offset)
-        np.clip(obs, self._obs_low, self._obs_high, out=obs)  # ±QVEL_CLIP on velocities, nothing else
-        return obs.astype(np.float32)
+        return self.morphology.observe(np.concatenate([self.data.qpos, self.data.qvel]))
 
     def is_healthy(self) -> bool:
         return not self._unhealthy(self.data)
