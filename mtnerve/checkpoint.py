@@ -6,13 +6,12 @@ state, the RNG states, the global step, the resolved config and the bodies' desc
 back with ``torch.load(weights_only=True)``, whose unpickler refuses every other object, so a file
 that carries a pickled callable is rejected instead of executed.
 
-Files are written atomically (temporary file, fsync, ``os.replace``, fsync of the directory), so a
-run killed at any moment leaves either the old or the new checkpoint, never a torn one.
+Files are written atomically (:mod:`mtnerve.files`: temporary file, fsync, ``os.replace``, fsync of
+the directory), so a run killed at any moment leaves either the old or the new checkpoint, never a torn one.
 """
 
 from __future__ import annotations
 
-import os
 import pickle
 import random
 import re
@@ -23,6 +22,7 @@ import numpy as np
 import torch
 
 from mtnerve.config import Config, config_from_dict
+from mtnerve.files import atomic_write_bytes, remove_torn_writes
 
 FORMAT = "mtnerve-checkpoint"
 VERSION = 1
@@ -56,33 +56,6 @@ def latest_checkpoint(run_dir: str | Path) -> Path | None:
     return ckpts[-1] if ckpts else None
 
 
-def _fsync_dir(path: Path) -> None:
-    try:
-        fd = os.open(path, os.O_RDONLY)
-    except OSError:
-        return
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
-
-
-def atomic_write_bytes(path: Path, write) -> None:
-    """Call ``write(file)`` on a temporary file beside ``path``, fsync it, and move it into place."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp.{os.getpid()}")
-    try:
-        with open(tmp, "wb") as f:
-            write(f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
-    _fsync_dir(path.parent)
-
-
 def save_checkpoint(state: dict[str, Any], run_dir: str | Path, iteration: int, keep: int) -> Path:
     """Write ``state`` as checkpoint ``iteration`` of the run and delete all but the newest ``keep``."""
     path = checkpoint_path(run_dir, iteration)
@@ -90,9 +63,7 @@ def save_checkpoint(state: dict[str, Any], run_dir: str | Path, iteration: int, 
     atomic_write_bytes(path, lambda f: torch.save(state, f))
     for old in list_checkpoints(run_dir)[:-keep]:
         old.unlink(missing_ok=True)
-    for torn in path.parent.glob(".ckpt_*.pt.tmp.*"):  # left by a process killed mid-write
-        if not torn.name.endswith(f".tmp.{os.getpid()}"):
-            torn.unlink(missing_ok=True)
+    remove_torn_writes(path.parent, "ckpt_*.pt")
     return path
 
 

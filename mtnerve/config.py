@@ -21,6 +21,7 @@ from typing import Any
 
 import yaml
 
+from mtnerve.files import atomic_write_bytes
 from mtnerve.models.config import LAYER_LISTS, MODEL_CHOICES, MODEL_KINDS, ModelConfig, ignored_options
 from mtnerve.walkers import WALKERS
 
@@ -423,13 +424,8 @@ def load_config(path: str | Path, overrides: list[str] | None = None) -> Config:
 def save_config(cfg: Config, path: str | Path) -> None:
     """Write the resolved config as YAML (readable back with :func:`load_config`), atomically: a kill
     mid-write leaves the old file, never a torn or empty one."""
-    path = Path(path)
-    tmp = path.with_name(f".{path.name}.tmp.{os.getpid()}")
-    with open(tmp, "w") as f:
-        yaml.safe_dump(_yaml_safe(cfg.to_dict()), f, sort_keys=False)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+    text = yaml.safe_dump(_yaml_safe(cfg.to_dict()), sort_keys=False)
+    atomic_write_bytes(Path(path), lambda f: f.write(text.encode()))
 
 
 __all__ = [

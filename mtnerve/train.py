@@ -28,7 +28,6 @@ from tqdm import tqdm
 
 from mtnerve.checkpoint import (
     CheckpointError,
-    atomic_write_bytes,
     check_compatible,
     latest_checkpoint,
     list_checkpoints,
@@ -39,6 +38,7 @@ from mtnerve.checkpoint import (
     set_rng_state,
 )
 from mtnerve.config import Config, config_from_dict, load_config, save_config
+from mtnerve.files import atomic_write_bytes
 from mtnerve.models import build_model
 from mtnerve.ppo.buffer import RolloutBuffer
 from mtnerve.ppo.gae import compute_gae

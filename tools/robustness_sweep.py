@@ -42,8 +42,8 @@ def main(argv: list[str] | None = None) -> int:
     from mtnerve.robustness import run_sweep
 
     args = build_parser().parse_args(argv)
-    if args.episodes < 1 or args.workers < 1 or (args.max_steps is not None and args.max_steps < 1):
-        print("robustness_sweep: error: --episodes, --workers and --max-steps must be at least 1", file=sys.stderr)
+    if args.workers < 1:  # run_sweep checks --episodes and --max-steps (a ValueError, reported below)
+        print("robustness_sweep: error: --workers must be at least 1", file=sys.stderr)
         return 2
     # A SIGTERM (a job scheduler, `kill`) stops the sweep as Ctrl-C does: the worker pool is terminated
     # on the way out instead of left running its cells, and the finished cells stay for a rerun.
