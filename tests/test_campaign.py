@@ -1,0 +1,106 @@
+"""The resumable campaign runner (tools/campaign.py): runs walked in order, finished ones skipped, a
+SIGKILL of the runner at any moment survived, every run trained by its commit's code."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import yaml
+
+REPO = Path(__file__).resolve().parent.parent
+TOOL = REPO / "tools" / "campaign.py"
+
+sys.path.insert(0, str(REPO / "tools"))
+import campaign  # noqa: E402
+
+TINY = {
+    "model": {"kind": "mlp", "mlp_layers": [8]},
+    "env": {"walkers": ["Hopper"], "envs_per_walker": 2},
+    "ppo": {"steps_per_env": 32, "epochs": 1, "minibatch_size": 64},
+    "train": {"total_steps": 320, "seed": 0, "torch_threads": 1, "checkpoint_every": 1},
+}
+
+
+def write_campaign(tmp_path: Path, runs: list[dict]) -> Path:
+    cfg = tmp_path / "tiny.yaml"
+    cfg.write_text(yaml.safe_dump(TINY))
+    for r in runs:
+        r.setdefault("config", str(cfg))
+    path = tmp_path / "campaign.yaml"
+    path.write_text(yaml.safe_dump({"results_dir": str(tmp_path / "results"), "runs": runs}))
+    return path
+
+
+def run_tool(*args: str, timeout: float = 300) -> subprocess.CompletedProcess:
+    env = dict(os.environ, WANDB_MODE="disabled")
+    return subprocess.run([sys.executable, str(TOOL), *args], capture_output=True, text=True, timeout=timeout, env=env)
+
+
+def rows(run_dir: Path) -> list[dict]:
+    return [json.loads(x) for x in (run_dir / "metrics.jsonl").read_text().splitlines()]
+
+
+def test_campaign_file_errors_name_the_entry(tmp_path):
+    bad = tmp_path / "c.yaml"
+    for text, expect in [
+        ("runs: []\nresults_dir: r\n", "non-empty list runs"),
+        ("results_dir: r\nruns: [{name: a, config: configs/default.yaml, sed: 1}]\n", "unknown keys ['sed']"),
+        ("results_dir: r\nruns: [{name: a, config: nope.yaml}]\n", "config nope.yaml does not exist"),
+        ("results_dir: r\nruns: [{name: a, config: configs/default.yaml}, {name: a, config: configs/default.yaml}]\n", "repeated"),
+    ]:
+        bad.write_text(text)
+        with pytest.raises(campaign.CampaignError, match=expect.replace("[", r"\[").replace("]", r"\]")):
+            campaign.load_campaign(bad)
+
+
+def test_runs_finish_from_the_commits_code_and_a_second_call_trains_nothing(tmp_path):
+    path = write_campaign(tmp_path, [{"name": "a", "seed": 0}, {"name": "b", "seed": 1, "overrides": ["ppo.lr=1e-3"]}])
+    out = run_tool("run", str(path), "--jobs", "2")
+    assert out.returncode == 0, out.stdout + out.stderr
+    head = subprocess.run(["git", "-C", str(REPO), "rev-parse", "HEAD"], capture_output=True, text=True).stdout.strip()
+    for name, seed in [("a", 0), ("b", 1)]:
+        run_dir = tmp_path / "results" / name
+        info = json.loads((run_dir / "campaign.json").read_text())
+        assert info["commit"] == head and info["seed"] == seed
+        assert f"mtnerve code: {campaign.CODE_CACHE / head / 'mtnerve' / '__init__.py'}" in (run_dir / "train.log").read_text()
+        finished = json.loads((run_dir / "finished.json").read_text())
+        assert finished["global_step"] == 320 == rows(run_dir)[-1]["global_step"]
+        assert [p.name for p in (run_dir / "checkpoints").glob("ckpt_*.pt")] == ["ckpt_0000005.pt"]  # newest only
+    assert yaml.safe_load((tmp_path / "results" / "b" / "config.yaml").read_text())["ppo"]["lr"] == 1e-3
+    before = (tmp_path / "results" / "a" / "metrics.jsonl").read_bytes()
+    again = run_tool("run", str(path))
+    assert again.returncode == 0 and "every run is finished" in again.stdout
+    assert (tmp_path / "results" / "a" / "metrics.jsonl").read_bytes() == before
+    status = run_tool("status", str(path))
+    assert "2/2 runs finished" in status.stdout and status.stdout.count("finished ") >= 2
+
+
+def test_a_sigkilled_campaign_takes_its_run_down_and_resumes_it_to_the_same_end(tmp_path):
+    long = dict(TINY, train=dict(TINY["train"], total_steps=3200))
+    path = write_campaign(tmp_path, [{"name": "a"}])
+    (tmp_path / "tiny.yaml").write_text(yaml.safe_dump(long))
+    run_dir = tmp_path / "results" / "a"
+    env = dict(os.environ, WANDB_MODE="disabled")
+    proc = subprocess.Popen([sys.executable, str(TOOL), "run", str(path)], env=env, stdout=subprocess.DEVNULL)
+    deadline = time.time() + 240
+    while not list((run_dir / "checkpoints").glob("ckpt_*.pt")) and time.time() < deadline:
+        time.sleep(0.5)
+    assert time.time() < deadline, "no checkpoint within 240 s"
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    deadline = time.time() + 30
+    while campaign.is_running(run_dir) and time.time() < deadline:  # the training process dies with it
+        time.sleep(0.2)
+    assert not campaign.is_running(run_dir)
+    assert not (run_dir / "finished.json").exists()
+    out = run_tool("run", str(path))
+    assert out.returncode == 0, out.stdout + out.stderr
+    assert "resuming a" in out.stdout
+    steps = [r["global_step"] for r in rows(run_dir)]
+    assert steps == list(range(64, 3201, 64))  # every iteration once, none lost or repeated
+    assert "--resume" in (run_dir / "train.log").read_text()

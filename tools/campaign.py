@@ -1,0 +1,420 @@
+"""A campaign: a list of training runs walked in order, resumable at any moment.
+
+    python tools/campaign.py run configs/campaigns/table2.yaml [--jobs 2]
+    python tools/campaign.py status configs/campaigns/table2.yaml
+
+``run`` starts every run of the campaign file that has not finished, resumes the ones that stopped
+(from their newest checkpoint) and skips the finished ones; with ``--jobs K`` it keeps K runs going
+at once, each a ``mtnerve train`` process of its own. It is idempotent and safe to kill with SIGKILL
+at any moment: a training process dies with the campaign (``PR_SET_PDEATHSIG``), every run is
+resumable from its newest checkpoint, and a run still held by another campaign process (an exclusive
+``flock`` on its directory's lock file, held by the training process itself) is left to it.
+
+One version of the training code per run. A new run records the commit at ``HEAD`` in its
+``campaign.json`` and trains from that commit's ``mtnerve/`` and ``morphologies/``, extracted with
+``git archive`` under ``runs/.campaign-code/<commit>/`` — never from the working tree, so editing
+(or committing) the code while the campaign runs changes no run already started, and a fresh clone
+resumes each run with the exact code that began it.
+
+A run directory under the campaign's ``results_dir`` holds what training writes (``config.yaml``,
+``metrics.jsonl``, ``checkpoints/`` with only the newest checkpoint: ``train.keep_checkpoints=1``),
+``campaign.json`` (commit, command, config source) and, once done, ``finished.json`` (steps, wall
+time, final returns). Commit the directory; ``train.log`` and the lock file are ignored by git.
+"""
+
+from __future__ import annotations
+
+import argparse
+import ctypes
+import fcntl
+import json
+import math
+import os
+import signal
+import statistics
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+REPO = Path(__file__).resolve().parent.parent
+CODE_CACHE = REPO / "runs" / ".campaign-code"
+LOCK_NAME = ".campaign.lock"
+POLL_S = 10.0
+# The training process's entry point: mtnerve's CLI imported from the code snapshot given as its first
+# argument. An editable install puts a finder ahead of sys.path that would import the working tree's
+# mtnerve instead, so that finder is dropped first.
+BOOTSTRAP = (
+    "import sys; sys.meta_path[:] = [f for f in sys.meta_path if not getattr(f, '__module__', '').startswith('__editable__')]; "
+    "sys.path.insert(0, sys.argv.pop(1)); import mtnerve; print('mtnerve code:', mtnerve.__file__, flush=True); "
+    "from mtnerve.cli import main; sys.exit(main(sys.argv[1:]))"
+)
+
+
+class CampaignError(RuntimeError):
+    """A campaign file or run directory that cannot be used; the message names what and why."""
+
+
+# ---------------------------------------------------------------------- the campaign file
+@dataclass
+class RunSpec:
+    name: str
+    config: Path
+    seed: int
+    overrides: list[str] = field(default_factory=list)
+    est_sps: float | None = None  # steps/s to expect before the run has measured its own
+
+    def fresh_args(self, run_dir: Path) -> list[str]:
+        return [
+            "--config", str(self.config), "--run-dir", str(run_dir), "--seed", str(self.seed),
+            *self.overrides, "train.keep_checkpoints=1", "train.progress=false",
+        ]  # fmt: skip
+
+
+@dataclass
+class Campaign:
+    path: Path
+    results_dir: Path
+    runs: list[RunSpec]
+
+    def run_dir(self, spec: RunSpec) -> Path:
+        return self.results_dir / spec.name
+
+
+def load_campaign(path: str | Path) -> Campaign:
+    path = Path(path)
+    try:
+        raw = yaml.safe_load(path.read_text())
+    except (OSError, yaml.YAMLError) as exc:
+        raise CampaignError(f"{path}: cannot read the campaign file ({exc})") from None
+    if not isinstance(raw, dict) or not isinstance(raw.get("runs"), list) or not raw["runs"]:
+        raise CampaignError(f"{path}: a campaign file is a mapping with results_dir and a non-empty list runs")
+    unknown = set(raw) - {"results_dir", "runs"}
+    if unknown:
+        raise CampaignError(f"{path}: unknown keys {sorted(unknown)} (allowed: results_dir, runs)")
+    if "results_dir" not in raw:
+        raise CampaignError(f"{path}: results_dir is missing")
+    runs, seen = [], set()
+    for i, entry in enumerate(raw["runs"]):
+        where = f"{path}: runs[{i}]"
+        if not isinstance(entry, dict) or "name" not in entry or "config" not in entry:
+            raise CampaignError(f"{where}: each run needs a name and a config")
+        extra = set(entry) - {"name", "config", "seed", "overrides", "est_sps"}
+        if extra:
+            raise CampaignError(f"{where}: unknown keys {sorted(extra)} (allowed: name, config, seed, overrides, est_sps)")
+        name = str(entry["name"])
+        if name in seen or "/" in name or name.startswith("."):
+            raise CampaignError(f"{where}: run name {name!r} is repeated or not a plain directory name")
+        seen.add(name)
+        config = REPO / entry["config"]
+        if not config.is_file():
+            raise CampaignError(f"{where}: config {entry['config']} does not exist")
+        overrides = entry.get("overrides", [])
+        if not isinstance(overrides, list) or not all(isinstance(o, str) and "=" in o for o in overrides):
+            raise CampaignError(f"{where}: overrides must be a list of key=value strings")
+        runs.append(RunSpec(name, config, int(entry.get("seed", 0)), overrides, entry.get("est_sps")))
+    return Campaign(path, REPO / raw["results_dir"], runs)
+
+
+# ---------------------------------------------------------------------- one run's state on disk
+def _read_json(path: Path) -> dict[str, Any] | None:
+    try:
+        return json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError):
+        return None
+
+
+def _write_json(path: Path, obj: dict[str, Any]) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(obj, indent=2) + "\n")
+    os.replace(tmp, path)
+
+
+def metrics_rows(run_dir: Path) -> list[dict[str, Any]]:
+    rows = []
+    try:
+        lines = (run_dir / "metrics.jsonl").read_text().splitlines()
+    except OSError:
+        return rows
+    for line in lines:
+        try:
+            rows.append(json.loads(line))
+        except json.JSONDecodeError:
+            continue  # a line torn by a kill; training rewrites it on resume
+    return rows
+
+
+def target_steps(run_dir: Path) -> int | None:
+    """The run's total env steps as training rounds them (whole control steps of every env)."""
+    try:
+        cfg = yaml.safe_load((run_dir / "config.yaml").read_text())
+        envs = cfg["env"]["envs_per_walker"] * (len(cfg["env"]["walkers"]) + len(cfg["env"].get("xml_files") or []))
+        return math.ceil(cfg["train"]["total_steps"] / envs) * envs
+    except (OSError, KeyError, TypeError, yaml.YAMLError):
+        return None
+
+
+def has_checkpoint(run_dir: Path) -> bool:
+    return any((run_dir / "checkpoints").glob("ckpt_*.pt"))
+
+
+def try_lock(run_dir: Path) -> int | None:
+    """An fd holding the run's exclusive lock, or None when another process holds it."""
+    run_dir.mkdir(parents=True, exist_ok=True)
+    fd = os.open(run_dir / LOCK_NAME, os.O_RDWR | os.O_CREAT, 0o644)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        os.close(fd)
+        return None
+    return fd
+
+
+def is_running(run_dir: Path) -> bool:
+    if not (run_dir / LOCK_NAME).exists():
+        return False
+    fd = try_lock(run_dir)
+    if fd is None:
+        return True
+    os.close(fd)
+    return False
+
+
+# ---------------------------------------------------------------------- code snapshots
+def git(*args: str) -> str:
+    return subprocess.run(["git", "-C", str(REPO), *args], check=True, capture_output=True, text=True).stdout.strip()
+
+
+def code_snapshot(commit: str) -> Path:
+    """``mtnerve/`` and ``morphologies/`` of ``commit``, extracted once under ``runs/.campaign-code``."""
+    dest = CODE_CACHE / commit
+    if (dest / "mtnerve" / "__init__.py").is_file():
+        return dest
+    CODE_CACHE.mkdir(parents=True, exist_ok=True)
+    tmp = CODE_CACHE / f".{commit}.{os.getpid()}"
+    tmp.mkdir()
+    archive = subprocess.run(["git", "-C", str(REPO), "archive", "--format=tar", commit, "mtnerve", "morphologies"],
+                             check=True, capture_output=True).stdout  # fmt: skip
+    subprocess.run(["tar", "-x", "-C", str(tmp)], input=archive, check=True)
+    try:
+        os.rename(tmp, dest)
+    except OSError:  # another campaign process extracted it first
+        subprocess.run(["rm", "-rf", str(tmp)], check=True)
+    return dest
+
+
+def _shown(path: Path) -> str:
+    """A path as the campaign records it: relative to the repository where it lies inside."""
+    return str(path.relative_to(REPO)) if path.is_relative_to(REPO) else str(path)
+
+
+def _die_with_parent() -> None:
+    PR_SET_PDEATHSIG = 1
+    ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGKILL)
+
+
+@dataclass
+class Child:
+    spec: RunSpec
+    run_dir: Path
+    proc: subprocess.Popen
+    lock_fd: int
+    started: float
+
+
+def start_run(campaign: Campaign, spec: RunSpec, lock_fd: int) -> Child:
+    run_dir = campaign.run_dir(spec)
+    info_path = run_dir / "campaign.json"
+    info = _read_json(info_path)
+    if has_checkpoint(run_dir):
+        if info is None:
+            raise CampaignError(f"{run_dir}: has checkpoints but no campaign.json, so its code version is unknown")
+        args = ["--resume", str(run_dir)]
+    else:  # a new run (or one killed before its first checkpoint): begins with HEAD's committed code
+        commit = git("rev-parse", "HEAD")
+        dirty = subprocess.run(["git", "-C", str(REPO), "diff", "--quiet", "HEAD", "--", "mtnerve", "morphologies"]).returncode != 0  # fmt: skip
+        info = {
+            "name": spec.name,
+            "commit": commit,
+            "config": _shown(spec.config),
+            "seed": spec.seed,
+            "overrides": spec.overrides,
+            "started": datetime.now(UTC).isoformat(timespec="seconds"),
+            "note": "trained from the commit's code (git archive), not the working tree"
+            + (", which had uncommitted changes to mtnerve/ or morphologies/" if dirty else ""),
+        }
+        args = spec.fresh_args(run_dir)
+        info["command"] = "mtnerve train " + " ".join(_shown(Path(a)) if a.startswith("/") else a for a in args)
+        _write_json(info_path, info)
+    code = code_snapshot(info["commit"])
+    env = dict(os.environ)
+    env["TORCH_EXTENSIONS_DIR"] = str(code / ".torch_extensions")  # the commit's kernels, built once
+    env.setdefault("WANDB_MODE", "disabled")
+    env.setdefault("MUJOCO_GL", "egl")
+    log = open(run_dir / "train.log", "a")
+    log.write(f"\n=== {datetime.now(UTC).isoformat(timespec='seconds')} code {info['commit'][:12]}: {' '.join(args)}\n")
+    log.flush()
+    proc = subprocess.Popen(
+        [sys.executable, "-c", BOOTSTRAP, str(code), "train", *args],
+        cwd=REPO, env=env, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+        pass_fds=(lock_fd,),  # the training process holds the run's lock as long as it lives
+        preexec_fn=_die_with_parent,
+    )  # fmt: skip
+    log.close()
+    return Child(spec, run_dir, proc, lock_fd, time.time())
+
+
+def finish_run(child: Child, rc: int) -> str:
+    """Write ``finished.json`` when the run reached its total; say how the process ended."""
+    os.close(child.lock_fd)
+    rows = metrics_rows(child.run_dir)
+    target = target_steps(child.run_dir)
+    done = rows[-1]["global_step"] if rows else 0
+    if rc != 0 or target is None or done < target or not has_checkpoint(child.run_dir):
+        return f"stopped (exit {rc}, {done}/{target} steps; see {child.run_dir / 'train.log'})"
+    last = rows[-1]
+    _write_json(child.run_dir / "finished.json", {
+        "global_step": done,
+        "iterations": last["iteration"],
+        "train_seconds": last.get("time/total_s"),
+        "finished": datetime.now(UTC).isoformat(timespec="seconds"),
+        "final": {k: v for k, v in last.items() if k.split("/")[0] in ("return", "length", "distance")},
+    })  # fmt: skip
+    return f"finished ({done} steps, {(last.get('time/total_s') or 0) / 3600:.2f} h of training)"
+
+
+# ---------------------------------------------------------------------- run / status
+def run_campaign(campaign: Campaign, jobs: int) -> int:
+    children: list[Child] = []
+    failed: set[str] = set()
+
+    def stop(signum, _frame):  # Ctrl-C / SIGTERM: the runs stop too (each resumes from its checkpoint)
+        for c in children:
+            c.proc.kill()
+        sys.exit(128 + signum)
+
+    signal.signal(signal.SIGINT, stop)
+    signal.signal(signal.SIGTERM, stop)
+    while True:
+        for c in list(children):
+            rc = c.proc.poll()
+            if rc is not None:
+                children.remove(c)
+                msg = finish_run(c, rc)
+                if not msg.startswith("finished"):
+                    failed.add(c.spec.name)
+                print(f"campaign: {c.spec.name}: {msg}", flush=True)
+        busy = {c.spec.name for c in children}
+        for spec in campaign.runs:
+            if len(children) >= jobs:
+                break
+            run_dir = campaign.run_dir(spec)
+            if spec.name in busy or spec.name in failed or (run_dir / "finished.json").exists():
+                continue
+            fd = try_lock(run_dir)
+            if fd is None:
+                continue  # another campaign process trains it
+            what = "resuming" if has_checkpoint(run_dir) else "starting"
+            try:
+                children.append(start_run(campaign, spec, fd))
+            except (CampaignError, subprocess.CalledProcessError) as exc:
+                os.close(fd)
+                failed.add(spec.name)
+                print(f"campaign: {spec.name}: cannot start: {exc}", flush=True)
+                continue
+            print(f"campaign: {what} {spec.name} (pid {children[-1].proc.pid})", flush=True)
+        if not children:
+            left = [s.name for s in campaign.runs if not (campaign.run_dir(s) / "finished.json").exists()]
+            others = [n for n in left if n not in failed]
+            if others:
+                print(f"campaign: {', '.join(others)} run in another campaign process", flush=True)
+            if failed:
+                print(f"campaign: not finished: {', '.join(sorted(failed))}", flush=True)
+                return 1
+            print("campaign: every run is finished" if not others else "campaign: nothing left for this process", flush=True)
+            return 0
+        time.sleep(POLL_S)
+
+
+def _rate(rows: list[dict[str, Any]], window: int = 10) -> float | None:
+    rates = [r["sps"] for r in rows[-window:] if r.get("sps")]
+    return statistics.median(rates) if rates else None
+
+
+def campaign_status(campaign: Campaign, jobs: int) -> list[dict[str, Any]]:
+    """One dict per run: state, steps, returns, measured rate and seconds left."""
+    out, rate_by_config = [], {}
+    for spec in campaign.runs:
+        run_dir = campaign.run_dir(spec)
+        rows = metrics_rows(run_dir)
+        if (rate := _rate(rows)) is not None:
+            rate_by_config.setdefault(spec.config, rate)
+    for spec in campaign.runs:
+        run_dir = campaign.run_dir(spec)
+        rows = metrics_rows(run_dir)
+        target = target_steps(run_dir)
+        if target is None:
+            cfg = yaml.safe_load(spec.config.read_text())
+            target = int(next((o.split("=", 1)[1] for o in spec.overrides if o.startswith("train.total_steps=")),
+                              cfg["train"]["total_steps"]))  # fmt: skip
+        done = rows[-1]["global_step"] if rows else 0
+        if (run_dir / "finished.json").exists():
+            state = "finished"
+        elif is_running(run_dir):
+            state = "running"
+        elif has_checkpoint(run_dir):
+            state = "stopped"
+        else:
+            state = "pending"
+        rate = _rate(rows) or rate_by_config.get(spec.config) or spec.est_sps
+        left_s = 0.0 if state == "finished" else (max(target - done, 0) / rate if rate else math.nan)
+        returns = {k.split("/", 1)[1]: v for k, v in (rows[-1] if rows else {}).items() if k.startswith("return/")}
+        out.append({"name": spec.name, "state": state, "steps": done, "target": target, "sps": rate,
+                    "left_s": left_s, "returns": returns})  # fmt: skip
+    return out
+
+
+def _hours(s: float) -> str:
+    return "?" if math.isnan(s) else f"{s / 3600:.1f} h"
+
+
+def print_status(campaign: Campaign, jobs: int) -> None:
+    rows = campaign_status(campaign, jobs)
+    width = max(len(r["name"]) for r in rows)
+    print(f"{'run':<{width}}  {'state':<8} {'steps':>17} {'sps':>6} {'left':>7}  returns (last 10 episodes per walker)")
+    for r in rows:
+        rets = " ".join(f"{k[:5]} {v:.0f}" for k, v in r["returns"].items() if v is not None)
+        sps = f"{r['sps']:.0f}" if r["sps"] else "?"
+        print(f"{r['name']:<{width}}  {r['state']:<8} {r['steps']:>8}/{r['target']:<8} {sps:>6} {_hours(r['left_s']):>7}  {rets}")
+    left = sum(r["left_s"] for r in rows)
+    n_done = sum(r["state"] == "finished" for r in rows)
+    print(f"{n_done}/{len(rows)} runs finished; about {_hours(left)} of one process left, "
+          f"{_hours(left / jobs)} with --jobs {jobs} (rates measured by each run, else by its config's runs, else est_sps)")  # fmt: skip
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("command", choices=["run", "status"])
+    parser.add_argument("campaign", type=Path, help="campaign file, e.g. configs/campaigns/table2.yaml")
+    parser.add_argument("--jobs", type=int, default=1, help="runs trained at once (one process each; default 1)")
+    args = parser.parse_args(argv)
+    if args.jobs < 1:
+        parser.error(f"--jobs must be at least 1, got {args.jobs}")
+    try:
+        campaign = load_campaign(args.campaign)
+        if args.command == "status":
+            print_status(campaign, args.jobs)
+            return 0
+        return run_campaign(campaign, args.jobs)
+    except CampaignError as exc:
+        print(f"campaign: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

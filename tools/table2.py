@@ -1,0 +1,222 @@
+#!/usr/bin/env python
+"""Table 2 of the NerveNet paper in our numbers, from a campaign's run directories, and its curves.
+
+    python tools/table2.py configs/campaigns/table2.yaml --doc docs/RESULTS.md --plot docs/table2_curves.png
+
+Each run directory of the campaign is classed by its resolved ``config.yaml``: a multi-task run (all
+five walkers) by its model kind, a single-task run by its model kind and walker. A run's reward on a
+walker is the mean over its last ``--last`` logged iterations (40, as the paper) of ``return/<walker>``
+(each the mean of the latest finished episodes); metres per episode likewise from ``distance/<walker>``.
+Multi-task runs of one model over several seeds are averaged (each seed is listed too). The ratio is
+multi-task ÷ single-task of the same model (MLP Sharing's denominator is the single-task MLP); a run
+that has not reached its total is marked with the share of it done.
+
+Writes the Markdown between ``<!-- table2:begin -->`` and ``<!-- table2:end -->`` in ``--doc`` (or
+prints it), and one learning-curve panel per walker to ``--plot``: every multi-task model (reward
+against steps per walker, seeds averaged) with the single-task runs dashed beside them. The last line
+printed is ``nervenet_mean_ratio=<value or nan>``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+import yaml
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from campaign import load_campaign, metrics_rows, target_steps  # noqa: E402
+
+WALKERS = ["HalfHumanoid", "Hopper", "Horse", "Ostrich", "Wolf"]
+LABELS = {"nervenet": "NerveNet", "mlp_sharing": "MLP Sharing", "mlp_aggregation": "MLP Aggregation",
+          "treenet": "TreeNet", "mlp": "MLP"}  # fmt: skip
+SINGLE_OF = {"nervenet": "nervenet", "mlp_sharing": "mlp"}  # a multi-task model's single-task denominator
+PAPER_RATIO = {  # Table 2 of the paper, per walker (WALKERS order), percent
+    "mlp_sharing": [57.7, 62.0, 69.7, 48.2, 54.5],
+    "treenet": [79.3, 98.0, 99.2, 57.4, 141.2],
+    "nervenet": [96.3, 101.8, 106.4, 98.8, 105.9],
+}
+PAPER_MEAN = {"mlp_sharing": 58.6, "treenet": 94.8, "nervenet": 101.8}
+BEGIN, END = "<!-- table2:begin -->", "<!-- table2:end -->"
+
+
+@dataclass
+class Run:
+    name: str
+    kind: str
+    walkers: list[str]
+    seed: int
+    rows: list[dict]
+    done: float  # share of the run's total steps reached
+
+    @property
+    def multitask(self) -> bool:
+        return len(self.walkers) > 1
+
+    def final(self, metric: str, walker: str, last: int) -> float | None:
+        values = [r[f"{metric}/{walker}"] for r in self.rows[-last:] if r.get(f"{metric}/{walker}") is not None]
+        return sum(values) / len(values) if values else None
+
+
+def read_runs(campaign_file: Path) -> list[Run]:
+    campaign = load_campaign(campaign_file)
+    runs = []
+    for spec in campaign.runs:
+        run_dir = campaign.run_dir(spec)
+        rows = metrics_rows(run_dir)
+        if not rows:
+            continue
+        cfg = yaml.safe_load((run_dir / "config.yaml").read_text())
+        target = target_steps(run_dir) or 1
+        runs.append(Run(spec.name, cfg["model"]["kind"], cfg["env"]["walkers"], cfg["train"]["seed"], rows,
+                        rows[-1]["global_step"] / target))  # fmt: skip
+    return runs
+
+
+def _mean(xs: list[float | None]) -> float | None:
+    xs = [x for x in xs if x is not None]
+    return sum(xs) / len(xs) if xs else None
+
+
+def _fmt(x: float | None, digits: int = 0) -> str:
+    return "–" if x is None else f"{x:.{digits}f}"
+
+
+def _progress(runs: list[Run]) -> str:
+    share = min(r.done for r in runs)
+    return "" if share >= 1 else f" (at {100 * share:.0f}%)"
+
+
+def tables(runs: list[Run], last: int) -> tuple[str, float]:
+    multi: dict[str, list[Run]] = {}
+    single: dict[tuple[str, str], Run] = {}
+    for r in runs:
+        if r.multitask:
+            multi.setdefault(r.kind, []).append(r)
+        else:
+            single[(r.kind, r.walkers[0])] = r
+    lines = [f"Reward: mean episode return over the last {last} iterations (metres per episode in brackets); "
+             "ratio: multi-task ÷ single-task of the same model, the paper's in brackets.", ""]  # fmt: skip
+    lines.append("| model | " + " | ".join(WALKERS) + " | mean ratio |")
+    lines.append("|---" * (len(WALKERS) + 2) + "|")
+    nervenet_mean = math.nan
+    for kind in ["nervenet", "mlp_sharing", "mlp_aggregation", "treenet"]:
+        group = multi.get(kind)
+        if not group:
+            continue
+        seeds = ", ".join(str(r.seed) for r in sorted(group, key=lambda r: r.seed))
+        cells, ratios = [], []
+        for i, w in enumerate(WALKERS):
+            ret = _mean([r.final("return", w, last) for r in group])
+            dist = _mean([r.final("distance", w, last) for r in group])
+            cell = f"{_fmt(ret)} ({_fmt(dist, 1)} m)"
+            den_run = single.get((SINGLE_OF.get(kind, ""), w))
+            den = den_run.final("return", w, last) if den_run else None
+            if ret is not None and den is not None and den > 0:
+                ratios.append(100 * ret / den)
+                cell += f", {100 * ret / den:.0f}%" + _progress([den_run])
+            if kind in PAPER_RATIO:
+                cell += f" [{PAPER_RATIO[kind][i]:.0f}%]"
+            cells.append(cell)
+        mean_ratio = sum(ratios) / len(ratios) if len(ratios) == len(WALKERS) else None
+        if kind == "nervenet" and mean_ratio is not None:
+            nervenet_mean = mean_ratio
+        paper = f" [{PAPER_MEAN[kind]:.1f}%]" if kind in PAPER_MEAN else ""
+        label = f"{LABELS[kind]} multi-task, seed{'s' if len(group) > 1 else ''} {seeds}{_progress(group)}"
+        lines.append(f"| {label} | " + " | ".join(cells) + f" | {_fmt(mean_ratio, 1)}{'%' if mean_ratio else ''}{paper} |")
+    for kind in ["nervenet", "mlp"]:
+        cells, have = [], []
+        for w in WALKERS:
+            r = single.get((kind, w))
+            if r is None:
+                cells.append("–")
+                continue
+            have.append(r)
+            cells.append(f"{_fmt(r.final('return', w, last))} ({_fmt(r.final('distance', w, last), 1)} m){_progress([r])}")
+        if have:
+            lines.append(f"| {LABELS[kind]} single-task, seed 0 | " + " | ".join(cells) + " | |")
+    lines.append("")
+    lines.append("Per seed (multi-task):")
+    lines.append("")
+    lines.append("| run | " + " | ".join(WALKERS) + " | steps |")
+    lines.append("|---" * (len(WALKERS) + 2) + "|")
+    for r in runs:
+        if r.multitask:
+            cells = [f"{_fmt(r.final('return', w, last))} ({_fmt(r.final('distance', w, last), 1)} m)" for w in WALKERS]
+            lines.append(f"| {r.name} | " + " | ".join(cells) + f" | {r.rows[-1]['global_step']:,} ({100 * r.done:.0f}%) |")
+    return "\n".join(lines), nervenet_mean
+
+
+def plot(runs: list[Run], out: Path, smooth: int = 5) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    colours = {"nervenet": "tab:blue", "mlp_sharing": "tab:orange", "mlp_aggregation": "tab:green",
+               "treenet": "tab:red", "mlp": "tab:orange"}  # fmt: skip
+    fig, axes = plt.subplots(1, len(WALKERS), figsize=(4 * len(WALKERS), 3.4), sharex=True)
+    for ax, w in zip(axes, WALKERS):
+        for r in runs:
+            if w not in r.walkers:
+                continue
+            pts = [(row["global_step"] / len(r.walkers), row[f"return/{w}"]) for row in r.rows if row.get(f"return/{w}") is not None]
+            if not pts:
+                continue
+            xs, ys = zip(*pts)
+            ys = [sum(ys[max(0, i - smooth + 1) : i + 1]) / len(ys[max(0, i - smooth + 1) : i + 1]) for i in range(len(ys))]
+            style = "-" if r.multitask else "--"
+            label = f"{LABELS[r.kind]} {'multi' if r.multitask else 'single'} s{r.seed}"
+            ax.plot(xs, ys, style, color=colours[r.kind], alpha=0.9 if r.seed == 0 else 0.5, lw=1.2, label=label)
+        ax.set_title(w)
+        ax.set_xlabel("env steps on this walker")
+        ax.grid(alpha=0.3)
+    axes[0].set_ylabel(f"return (mean of {smooth} iterations)")
+    handles = {}
+    for ax in axes:
+        for h, lab in zip(*ax.get_legend_handles_labels()):
+            handles.setdefault(lab, h)
+    fig.legend(list(handles.values()), list(handles), loc="lower center", ncol=min(len(handles), 6), fontsize=8)
+    fig.tight_layout(rect=(0, 0.12, 1, 1))
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+
+
+def write_between_markers(doc: Path, text: str) -> None:
+    body = doc.read_text() if doc.exists() else f"{BEGIN}\n{END}\n"
+    if BEGIN not in body or END not in body:
+        raise SystemExit(f"error: {doc} has no {BEGIN} … {END} section to fill")
+    head, rest = body.split(BEGIN, 1)
+    _, tail = rest.split(END, 1)
+    doc.write_text(f"{head}{BEGIN}\n{text}\n{END}{tail}")
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("campaign", type=Path, help="campaign file, e.g. configs/campaigns/table2.yaml")
+    p.add_argument("--last", type=int, default=40, help="logged iterations averaged per run (default 40, the paper's)")
+    p.add_argument("--doc", type=Path, help="Markdown file whose table2 section is rewritten (else printed)")
+    p.add_argument("--plot", type=Path, help="PNG of the learning curves, one panel per walker")
+    args = p.parse_args(argv)
+    if args.last < 1:
+        p.error("--last must be at least 1")
+    runs = read_runs(args.campaign)
+    if not runs:
+        raise SystemExit(f"error: no run of {args.campaign} has logged an iteration yet")
+    text, nervenet_mean = tables(runs, args.last)
+    if args.doc:
+        write_between_markers(args.doc, text)
+    else:
+        print(text)
+    if args.plot:
+        plot(runs, args.plot)
+    print(f"nervenet_mean_ratio={nervenet_mean:.1f}" if not math.isnan(nervenet_mean) else "nervenet_mean_ratio=nan")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
