@@ -26,13 +26,13 @@ TINY = {
 }
 
 
-def write_campaign(tmp_path: Path, runs: list[dict]) -> Path:
+def write_campaign(tmp_path: Path, runs: list[dict], **extra) -> Path:
     cfg = tmp_path / "tiny.yaml"
     cfg.write_text(yaml.safe_dump(TINY))
     for r in runs:
         r.setdefault("config", str(cfg))
     path = tmp_path / "campaign.yaml"
-    path.write_text(yaml.safe_dump({"results_dir": str(tmp_path / "results"), "runs": runs}))
+    path.write_text(yaml.safe_dump({"results_dir": str(tmp_path / "results"), "runs": runs, **extra}))
     return path
 
 
@@ -52,6 +52,7 @@ def test_campaign_file_errors_name_the_entry(tmp_path):
         ("results_dir: r\nruns: [{name: a, config: configs/default.yaml, sed: 1}]\n", "unknown keys ['sed']"),
         ("results_dir: r\nruns: [{name: a, config: nope.yaml}]\n", "config nope.yaml does not exist"),
         ("results_dir: r\nruns: [{name: a, config: configs/default.yaml}, {name: a, config: configs/default.yaml}]\n", "repeated"),
+        ("results_dir: r\ncommit: 0000000\nruns: [{name: a, config: configs/default.yaml}]\n", "is not a commit"),
     ]:
         bad.write_text(text)
         with pytest.raises(campaign.CampaignError, match=expect.replace("[", r"\[").replace("]", r"\]")):
@@ -59,7 +60,8 @@ def test_campaign_file_errors_name_the_entry(tmp_path):
 
 
 def test_runs_finish_from_the_commits_code_and_a_second_call_trains_nothing(tmp_path):
-    path = write_campaign(tmp_path, [{"name": "a", "seed": 0}, {"name": "b", "seed": 1, "overrides": ["ppo.lr=1e-3"]}])
+    runs = [{"name": "a", "seed": 0}, {"name": "b", "seed": 1, "overrides": ["ppo.lr=1e-3"]}]
+    path = write_campaign(tmp_path, runs, commit="HEAD")
     out = run_tool("run", str(path), "--jobs", "2")
     assert out.returncode == 0, out.stdout + out.stderr
     head = subprocess.run(["git", "-C", str(REPO), "rev-parse", "HEAD"], capture_output=True, text=True).stdout.strip()

@@ -10,11 +10,12 @@ at any moment: a training process dies with the campaign (``PR_SET_PDEATHSIG``),
 resumable from its newest checkpoint, and a run still held by another campaign process (an exclusive
 ``flock`` on its directory's lock file, held by the training process itself) is left to it.
 
-One version of the training code per run. A new run records the commit at ``HEAD`` in its
-``campaign.json`` and trains from that commit's ``mtnerve/`` and ``morphologies/``, extracted with
-``git archive`` under ``runs/.campaign-code/<commit>/`` — never from the working tree, so editing
-(or committing) the code while the campaign runs changes no run already started, and a fresh clone
-resumes each run with the exact code that began it.
+One version of the training code per run. A new run records the campaign file's ``commit`` (or, if
+it names none, ``HEAD``) in its ``campaign.json`` and trains from that commit's ``mtnerve/``,
+``morphologies/`` and ``configs/``, extracted with ``git archive`` under
+``runs/.campaign-code/<commit>/`` — never from the working tree, so editing (or committing) the code
+while the campaign runs changes no run already started, and a fresh clone resumes each run with the
+exact code that began it. A pinned ``commit`` gives every run of the campaign the same code.
 
 A run directory under the campaign's ``results_dir`` holds what training writes (``config.yaml``,
 ``metrics.jsonl``, ``checkpoints/`` with only the newest checkpoint: ``train.keep_checkpoints=1``),
@@ -69,9 +70,13 @@ class RunSpec:
     overrides: list[str] = field(default_factory=list)
     est_sps: float | None = None  # steps/s to expect before the run has measured its own
 
-    def fresh_args(self, run_dir: Path) -> list[str]:
+    def fresh_args(self, run_dir: Path, code: Path) -> list[str]:
+        """A new run's training arguments; a config inside the repository is read from the code snapshot."""
+        config = code / self.config.relative_to(REPO) if self.config.is_relative_to(REPO) else self.config
+        if not config.is_file():
+            raise CampaignError(f"{self.config.relative_to(REPO)} is not in the commit {code.name[:12]}")
         return [
-            "--config", str(self.config), "--run-dir", str(run_dir), "--seed", str(self.seed),
+            "--config", str(config), "--run-dir", str(run_dir), "--seed", str(self.seed),
             *self.overrides, "train.keep_checkpoints=1", "train.progress=false",
         ]  # fmt: skip
 
@@ -81,6 +86,7 @@ class Campaign:
     path: Path
     results_dir: Path
     runs: list[RunSpec]
+    commit: str | None = None  # the code every new run trains with; None: HEAD when the run starts
 
     def run_dir(self, spec: RunSpec) -> Path:
         return self.results_dir / spec.name
@@ -94,9 +100,9 @@ def load_campaign(path: str | Path) -> Campaign:
         raise CampaignError(f"{path}: cannot read the campaign file ({exc})") from None
     if not isinstance(raw, dict) or not isinstance(raw.get("runs"), list) or not raw["runs"]:
         raise CampaignError(f"{path}: a campaign file is a mapping with results_dir and a non-empty list runs")
-    unknown = set(raw) - {"results_dir", "runs"}
+    unknown = set(raw) - {"results_dir", "runs", "commit"}
     if unknown:
-        raise CampaignError(f"{path}: unknown keys {sorted(unknown)} (allowed: results_dir, runs)")
+        raise CampaignError(f"{path}: unknown keys {sorted(unknown)} (allowed: results_dir, runs, commit)")
     if "results_dir" not in raw:
         raise CampaignError(f"{path}: results_dir is missing")
     runs, seen = [], set()
@@ -118,7 +124,13 @@ def load_campaign(path: str | Path) -> Campaign:
         if not isinstance(overrides, list) or not all(isinstance(o, str) and "=" in o for o in overrides):
             raise CampaignError(f"{where}: overrides must be a list of key=value strings")
         runs.append(RunSpec(name, config, int(entry.get("seed", 0)), overrides, entry.get("est_sps")))
-    return Campaign(path, REPO / raw["results_dir"], runs)
+    commit = None
+    if raw.get("commit") is not None:
+        try:
+            commit = git("rev-parse", "--verify", f"{raw['commit']}^{{commit}}")
+        except subprocess.CalledProcessError:
+            raise CampaignError(f"{path}: commit {raw['commit']} is not a commit of this repository") from None
+    return Campaign(path, REPO / raw["results_dir"], runs, commit)
 
 
 # ---------------------------------------------------------------------- one run's state on disk
@@ -191,14 +203,14 @@ def git(*args: str) -> str:
 
 
 def code_snapshot(commit: str) -> Path:
-    """``mtnerve/`` and ``morphologies/`` of ``commit``, extracted once under ``runs/.campaign-code``."""
+    """``mtnerve/``, ``morphologies/`` and ``configs/`` of ``commit``, extracted once under ``runs/.campaign-code``."""
     dest = CODE_CACHE / commit
     if (dest / "mtnerve" / "__init__.py").is_file():
         return dest
     CODE_CACHE.mkdir(parents=True, exist_ok=True)
     tmp = CODE_CACHE / f".{commit}.{os.getpid()}"
     tmp.mkdir()
-    archive = subprocess.run(["git", "-C", str(REPO), "archive", "--format=tar", commit, "mtnerve", "morphologies"],
+    archive = subprocess.run(["git", "-C", str(REPO), "archive", "--format=tar", commit, "mtnerve", "morphologies", "configs"],
                              check=True, capture_output=True).stdout  # fmt: skip
     subprocess.run(["tar", "-x", "-C", str(tmp)], input=archive, check=True)
     try:
@@ -235,9 +247,10 @@ def start_run(campaign: Campaign, spec: RunSpec, lock_fd: int) -> Child:
         if info is None:
             raise CampaignError(f"{run_dir}: has checkpoints but no campaign.json, so its code version is unknown")
         args = ["--resume", str(run_dir)]
-    else:  # a new run (or one killed before its first checkpoint): begins with HEAD's committed code
-        commit = git("rev-parse", "HEAD")
-        dirty = subprocess.run(["git", "-C", str(REPO), "diff", "--quiet", "HEAD", "--", "mtnerve", "morphologies"]).returncode != 0  # fmt: skip
+    else:  # a new run (or one killed before its first checkpoint): the campaign's commit, else HEAD's
+        commit = campaign.commit or git("rev-parse", "HEAD")
+        dirty = subprocess.run(["git", "-C", str(REPO), "diff", "--quiet", commit, "--", "mtnerve", "morphologies", "configs"]).returncode != 0  # fmt: skip
+        args = spec.fresh_args(run_dir, code_snapshot(commit))
         info = {
             "name": spec.name,
             "commit": commit,
@@ -245,10 +258,9 @@ def start_run(campaign: Campaign, spec: RunSpec, lock_fd: int) -> Child:
             "seed": spec.seed,
             "overrides": spec.overrides,
             "started": datetime.now(UTC).isoformat(timespec="seconds"),
-            "note": "trained from the commit's code (git archive), not the working tree"
-            + (", which had uncommitted changes to mtnerve/ or morphologies/" if dirty else ""),
+            "note": "trained from the commit's code and config (git archive), not the working tree"
+            + (", which differed from it in mtnerve/, morphologies/ or configs/" if dirty else ""),
         }
-        args = spec.fresh_args(run_dir)
         info["command"] = "mtnerve train " + " ".join(_shown(Path(a)) if a.startswith("/") else a for a in args)
         _write_json(info_path, info)
     code = code_snapshot(info["commit"])

@@ -2,9 +2,10 @@
 # 1M environment steps per walker, the shipped configs unchanged. Runs are walked in this order:
 #   python tools/campaign.py run configs/campaigns/table2.yaml --jobs 2   # start or continue
 #   python tools/campaign.py status configs/campaigns/table2.yaml         # steps, returns, time left
-# est_sps: 1-process, 1-thread steps/s measured on the 2-vCPU Xeon (issue 17), used for the time left
+# est_sps: 1-process, 1-thread steps/s measured on a 2-vCPU AMD EPYC (issue 17), used for the time left
 # until a run has measured its own.
 results_dir: results/table2
+commit: 69e3fac21cc35eaa47bd614d20a48c49aede61c6  # every run trains with this code (the commit the campaign began on)
 runs:
   - {name: mt-nervenet-s0, config: configs/nervenet_multitask.yaml, seed: 0, est_sps: 404}
   - {name: mt-mlp-sharing-s0, config: configs/mlp_sharing_multitask.yaml, seed: 0, est_sps: 2413}
