@@ -15,7 +15,7 @@ import yaml
 REPO = Path(__file__).resolve().parent.parent
 TOOL = REPO / "tools" / "campaign.py"
 
-sys.path.insert(0, str(REPO / "tools"))
+sys.path.insert(0, str(REPO / "tools"))  # the tools are scripts, imported by path
 import campaign  # noqa: E402
 
 TINY = {
@@ -106,3 +106,38 @@ def test_a_sigkilled_campaign_takes_its_run_down_and_resumes_it_to_the_same_end(
     steps = [r["global_step"] for r in rows(run_dir)]
     assert steps == list(range(64, 3201, 64))  # every iteration once, none lost or repeated
     assert "--resume" in (run_dir / "train.log").read_text()
+
+
+def test_table2_ratio_is_multi_over_single_as_multitask_ratio_computes_it(tmp_path):
+    """tools/table2.py and tools/multitask_ratio.py read the same run directories the same way."""
+    import table2
+    from multitask_ratio import final_returns
+
+    walkers = table2.WALKERS
+    runs = [{"name": "mt", "config": "configs/nervenet_multitask.yaml"}]
+    runs += [{"name": f"st-{w}", "config": "configs/nervenet_single.yaml"} for w in walkers]
+    path = tmp_path / "c.yaml"
+    path.write_text(yaml.safe_dump({"results_dir": str(tmp_path / "r"), "runs": runs}))
+    for r in runs:
+        d = tmp_path / "r" / r["name"]
+        d.mkdir(parents=True)
+        ws = walkers if r["name"] == "mt" else [r["name"][3:]]
+        cfg = yaml.safe_load((REPO / r["config"]).read_text())
+        cfg["env"]["walkers"] = ws
+        (d / "config.yaml").write_text(yaml.safe_dump(cfg))
+        lines = []
+        for it in range(1, 61):  # returns rise with the iteration, differently per walker and run
+            row = {"global_step": it * 1000, "iteration": it}
+            for k, w in enumerate(ws):
+                row[f"return/{w}"] = (it * (k + 1) + (0 if r["name"] == "mt" else 500)) if it > 3 else None
+                row[f"distance/{w}"] = it / 10
+            lines.append(json.dumps(row))
+        (d / "metrics.jsonl").write_text("\n".join(lines) + "\n")
+    text, mean = table2.tables(table2.read_runs(path), last=40)
+    _, multi = final_returns(tmp_path / "r" / "mt", 40)
+    expect = []
+    for w in walkers:
+        _, single = final_returns(tmp_path / "r" / f"st-{w}", 40)
+        expect.append(100 * multi[w] / single[w])
+        assert f"{multi[w]:.0f} (4.0 m), {100 * multi[w] / single[w]:.0f}%" in text
+    assert mean == pytest.approx(sum(expect) / len(expect))
