@@ -36,8 +36,12 @@ def write_campaign(tmp_path: Path, runs: list[dict], **extra) -> Path:
     return path
 
 
+# The PyTorch path: each new commit's snapshot would otherwise build the C++ kernels first (a minute).
+ENV = dict(os.environ, WANDB_MODE="disabled", MTNERVE_KERNELS="torch")
+
+
 def run_tool(*args: str, timeout: float = 300) -> subprocess.CompletedProcess:
-    env = dict(os.environ, WANDB_MODE="disabled")
+    env = ENV
     return subprocess.run([sys.executable, str(TOOL), *args], capture_output=True, text=True, timeout=timeout, env=env)
 
 
@@ -60,12 +64,13 @@ def test_campaign_file_errors_name_the_entry(tmp_path):
 
 
 def test_runs_finish_from_the_commits_code_and_a_second_call_trains_nothing(tmp_path):
-    runs = [{"name": "a", "seed": 0}, {"name": "b", "seed": 1, "overrides": ["ppo.lr=1e-3"]}]
+    runs = [{"name": "a", "seed": 0}, {"name": "b", "seed": 1, "overrides": ["ppo.lr=1e-3"]},
+            {"name": "c", "init_from": str(tmp_path / "results" / "a")}]  # waits for a to finish, then starts from it
     path = write_campaign(tmp_path, runs, commit="HEAD")
     out = run_tool("run", str(path), "--jobs", "2")
     assert out.returncode == 0, out.stdout + out.stderr
     head = subprocess.run(["git", "-C", str(REPO), "rev-parse", "HEAD"], capture_output=True, text=True).stdout.strip()
-    for name, seed in [("a", 0), ("b", 1)]:
+    for name, seed in [("a", 0), ("b", 1), ("c", 0)]:
         run_dir = tmp_path / "results" / name
         info = json.loads((run_dir / "campaign.json").read_text())
         assert info["commit"] == head and info["seed"] == seed
@@ -74,12 +79,14 @@ def test_runs_finish_from_the_commits_code_and_a_second_call_trains_nothing(tmp_
         assert finished["global_step"] == 320 == rows(run_dir)[-1]["global_step"]
         assert [p.name for p in (run_dir / "checkpoints").glob("ckpt_*.pt")] == ["ckpt_0000005.pt"]  # newest only
     assert yaml.safe_load((tmp_path / "results" / "b" / "config.yaml").read_text())["ppo"]["lr"] == 1e-3
+    assert "--init-from" in json.loads((tmp_path / "results" / "c" / "campaign.json").read_text())["command"]
+    assert "initialised from" in (tmp_path / "results" / "c" / "train.log").read_text()
     before = (tmp_path / "results" / "a" / "metrics.jsonl").read_bytes()
     again = run_tool("run", str(path))
     assert again.returncode == 0 and "every run is finished" in again.stdout
     assert (tmp_path / "results" / "a" / "metrics.jsonl").read_bytes() == before
     status = run_tool("status", str(path))
-    assert "2/2 runs finished" in status.stdout and status.stdout.count("finished ") >= 2
+    assert "3/3 runs finished" in status.stdout and status.stdout.count("finished ") >= 2
 
 
 def test_a_sigkilled_campaign_takes_its_run_down_and_resumes_it_to_the_same_end(tmp_path):
@@ -87,8 +94,7 @@ def test_a_sigkilled_campaign_takes_its_run_down_and_resumes_it_to_the_same_end(
     path = write_campaign(tmp_path, [{"name": "a"}])
     (tmp_path / "tiny.yaml").write_text(yaml.safe_dump(long))
     run_dir = tmp_path / "results" / "a"
-    env = dict(os.environ, WANDB_MODE="disabled")
-    proc = subprocess.Popen([sys.executable, str(TOOL), "run", str(path)], env=env, stdout=subprocess.DEVNULL)
+    proc = subprocess.Popen([sys.executable, str(TOOL), "run", str(path)], env=ENV, stdout=subprocess.DEVNULL)
     deadline = time.time() + 240
     while not list((run_dir / "checkpoints").glob("ckpt_*.pt")) and time.time() < deadline:
         time.sleep(0.5)

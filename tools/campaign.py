@@ -69,6 +69,7 @@ class RunSpec:
     seed: int
     overrides: list[str] = field(default_factory=list)
     est_sps: float | None = None  # steps/s to expect before the run has measured its own
+    init_from: Path | None = None  # a run dir or checkpoint whose weights a new run starts from (fine-tuning)
 
     def fresh_args(self, run_dir: Path, code: Path) -> list[str]:
         """A new run's training arguments; a config inside the repository is read from the code snapshot."""
@@ -77,6 +78,7 @@ class RunSpec:
             raise CampaignError(f"{self.config.relative_to(REPO)} is not in the commit {code.name[:12]}")
         return [
             "--config", str(config), "--run-dir", str(run_dir), "--seed", str(self.seed),
+            *(["--init-from", str(self.init_from)] if self.init_from else []),
             *self.overrides, "train.keep_checkpoints=1", "train.progress=false",
         ]  # fmt: skip
 
@@ -110,9 +112,9 @@ def load_campaign(path: str | Path) -> Campaign:
         where = f"{path}: runs[{i}]"
         if not isinstance(entry, dict) or "name" not in entry or "config" not in entry:
             raise CampaignError(f"{where}: each run needs a name and a config")
-        extra = set(entry) - {"name", "config", "seed", "overrides", "est_sps"}
-        if extra:
-            raise CampaignError(f"{where}: unknown keys {sorted(extra)} (allowed: name, config, seed, overrides, est_sps)")
+        allowed = {"name", "config", "seed", "overrides", "est_sps", "init_from"}
+        if extra := set(entry) - allowed:
+            raise CampaignError(f"{where}: unknown keys {sorted(extra)} (allowed: {', '.join(sorted(allowed))})")
         name = str(entry["name"])
         if name in seen or "/" in name or name.startswith("."):
             raise CampaignError(f"{where}: run name {name!r} is repeated or not a plain directory name")
@@ -123,7 +125,8 @@ def load_campaign(path: str | Path) -> Campaign:
         overrides = entry.get("overrides", [])
         if not isinstance(overrides, list) or not all(isinstance(o, str) and "=" in o for o in overrides):
             raise CampaignError(f"{where}: overrides must be a list of key=value strings")
-        runs.append(RunSpec(name, config, int(entry.get("seed", 0)), overrides, entry.get("est_sps")))
+        init_from = REPO / entry["init_from"] if entry.get("init_from") else None  # may not exist yet: checked at start
+        runs.append(RunSpec(name, config, int(entry.get("seed", 0)), overrides, entry.get("est_sps"), init_from))
     commit = None
     if raw.get("commit") is not None:
         try:
@@ -175,6 +178,16 @@ def has_checkpoint(run_dir: Path) -> bool:
     return any((run_dir / "checkpoints").glob("ckpt_*.pt"))
 
 
+def init_ready(path: Path) -> bool:
+    """Whether a fine-tuning run can start from ``path``: a checkpoint file, a finished campaign run,
+    or a directory of checkpoints that no campaign is training."""
+    if path.is_file():
+        return True
+    if (path / "campaign.json").is_file():
+        return (path / "finished.json").is_file()
+    return has_checkpoint(path)
+
+
 def try_lock(run_dir: Path) -> int | None:
     """An fd holding the run's exclusive lock, or None when another process holds it."""
     run_dir.mkdir(parents=True, exist_ok=True)
@@ -202,22 +215,48 @@ def git(*args: str) -> str:
     return subprocess.run(["git", "-C", str(REPO), *args], check=True, capture_output=True, text=True).stdout.strip()
 
 
+SNAPSHOT_PARTS = ("mtnerve", "morphologies", "configs")
+
+
 def code_snapshot(commit: str) -> Path:
-    """``mtnerve/``, ``morphologies/`` and ``configs/`` of ``commit``, extracted once under ``runs/.campaign-code``."""
+    """``mtnerve/``, ``morphologies/`` and ``configs/`` of ``commit``, extracted once under ``runs/.campaign-code``.
+
+    A snapshot made with fewer parts (an older campaign) gets the missing ones added in place, keeping
+    its kernel build; the ``.parts`` file says what a finished extraction holds."""
     dest = CODE_CACHE / commit
-    if (dest / "mtnerve" / "__init__.py").is_file():
+    marker = dest / ".parts"
+    if marker.is_file() and marker.read_text().split() == list(SNAPSHOT_PARTS):
         return dest
-    CODE_CACHE.mkdir(parents=True, exist_ok=True)
-    tmp = CODE_CACHE / f".{commit}.{os.getpid()}"
-    tmp.mkdir()
-    archive = subprocess.run(["git", "-C", str(REPO), "archive", "--format=tar", commit, "mtnerve", "morphologies", "configs"],
+    target = dest if dest.is_dir() else CODE_CACHE / f".{commit}.{os.getpid()}"
+    missing = [p for p in SNAPSHOT_PARTS if not (target / p).is_dir()]
+    target.mkdir(parents=True, exist_ok=True)
+    archive = subprocess.run(["git", "-C", str(REPO), "archive", "--format=tar", commit, *missing],
                              check=True, capture_output=True).stdout  # fmt: skip
-    subprocess.run(["tar", "-x", "-C", str(tmp)], input=archive, check=True)
-    try:
-        os.rename(tmp, dest)
-    except OSError:  # another campaign process extracted it first
-        subprocess.run(["rm", "-rf", str(tmp)], check=True)
+    subprocess.run(["tar", "-x", "-C", str(target)], input=archive, check=True)
+    (target / ".parts").write_text(" ".join(SNAPSHOT_PARTS) + "\n")
+    if target != dest:
+        try:
+            os.rename(target, dest)
+        except OSError:  # another campaign process extracted it first
+            subprocess.run(["rm", "-rf", str(target)], check=True)
     return dest
+
+
+def hold_snapshot(code: Path) -> int:
+    """An fd holding a shared lock on the snapshot, for a training process to inherit.
+
+    Its kernel build (``.torch_extensions``) is guarded by torch's lock file, which a process killed
+    mid-build leaves behind, stalling every later build for ever. When no live process holds the
+    snapshot (the exclusive lock is free), such lock files are stale and are removed first."""
+    fd = os.open(code / ".users", os.O_RDWR | os.O_CREAT, 0o644)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        for stale in (code / ".torch_extensions").glob("*/lock"):
+            stale.unlink(missing_ok=True)
+    except BlockingIOError:
+        pass  # other training processes use it: a lock file there may be a live build
+    fcntl.flock(fd, fcntl.LOCK_SH)
+    return fd
 
 
 def _shown(path: Path) -> str:
@@ -250,6 +289,9 @@ def start_run(campaign: Campaign, spec: RunSpec, lock_fd: int) -> Child:
     else:  # a new run (or one killed before its first checkpoint): the campaign's commit, else HEAD's
         commit = campaign.commit or git("rev-parse", "HEAD")
         dirty = subprocess.run(["git", "-C", str(REPO), "diff", "--quiet", commit, "--", "mtnerve", "morphologies", "configs"]).returncode != 0  # fmt: skip
+        if spec.init_from is not None and not init_ready(spec.init_from):
+            raise CampaignError(f"init_from {_shown(spec.init_from)} is not ready: a campaign run must have finished, "
+                                "another directory must hold a checkpoint")  # fmt: skip
         args = spec.fresh_args(run_dir, code_snapshot(commit))
         info = {
             "name": spec.name,
@@ -268,16 +310,18 @@ def start_run(campaign: Campaign, spec: RunSpec, lock_fd: int) -> Child:
     env["TORCH_EXTENSIONS_DIR"] = str(code / ".torch_extensions")  # the commit's kernels, built once
     env.setdefault("WANDB_MODE", "disabled")
     env.setdefault("MUJOCO_GL", "egl")
+    users_fd = hold_snapshot(code)
     log = open(run_dir / "train.log", "a")
     log.write(f"\n=== {datetime.now(UTC).isoformat(timespec='seconds')} code {info['commit'][:12]}: {' '.join(args)}\n")
     log.flush()
     proc = subprocess.Popen(
         [sys.executable, "-c", BOOTSTRAP, str(code), "train", *args],
         cwd=REPO, env=env, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
-        pass_fds=(lock_fd,),  # the training process holds the run's lock as long as it lives
+        pass_fds=(lock_fd, users_fd),  # the training process holds the run's lock as long as it lives
         preexec_fn=_die_with_parent,
     )  # fmt: skip
     log.close()
+    os.close(users_fd)  # the training process holds the snapshot now
     return Child(spec, run_dir, proc, lock_fd, time.time())
 
 
@@ -322,11 +366,15 @@ def run_campaign(campaign: Campaign, jobs: int) -> int:
                     failed.add(c.spec.name)
                 print(f"campaign: {c.spec.name}: {msg}", flush=True)
         busy = {c.spec.name for c in children}
+        waiting = set()  # new runs whose init_from has not finished yet
         for spec in campaign.runs:
             if len(children) >= jobs:
                 break
             run_dir = campaign.run_dir(spec)
             if spec.name in busy or spec.name in failed or (run_dir / "finished.json").exists():
+                continue
+            if spec.init_from is not None and not has_checkpoint(run_dir) and not init_ready(spec.init_from):
+                waiting.add(spec.name)
                 continue
             fd = try_lock(run_dir)
             if fd is None:
@@ -342,11 +390,14 @@ def run_campaign(campaign: Campaign, jobs: int) -> int:
             print(f"campaign: {what} {spec.name} (pid {children[-1].proc.pid})", flush=True)
         if not children:
             left = [s.name for s in campaign.runs if not (campaign.run_dir(s) / "finished.json").exists()]
-            others = [n for n in left if n not in failed]
+            others = [n for n in left if n not in failed and n not in waiting]
             if others:
                 print(f"campaign: {', '.join(others)} run in another campaign process", flush=True)
-            if failed:
-                print(f"campaign: not finished: {', '.join(sorted(failed))}", flush=True)
+            if waiting:
+                print(f"campaign: {', '.join(sorted(waiting))} wait for their init_from run to finish", flush=True)
+            if failed or waiting:
+                if failed:
+                    print(f"campaign: not finished: {', '.join(sorted(failed))}", flush=True)
                 return 1
             print("campaign: every run is finished" if not others else "campaign: nothing left for this process", flush=True)
             return 0
