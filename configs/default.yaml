@@ -1,8 +1,13 @@
 # A small multi-task run over all five walkers that finishes in a few minutes on 2 CPU cores:
 #   mtnerve train --config configs/default.yaml
-# The same NerveNet as configs/nervenet_multitask.yaml with a shorter run, shorter rollouts and
-# fewer, larger minibatches (fast on a CPU); the returns and episode lengths of every walker rise
-# within this budget (alive bonus first, then forward speed).
+# The same NerveNet as configs/nervenet_multitask.yaml with a shorter run (30k env steps per walker),
+# shorter rollouts and fewer, larger minibatches (fast on a CPU). What to expect at this budget:
+# HalfHumanoid, Hopper and Ostrich learn to stay up and start to move (return, episode length and
+# metres per episode rise). Horse and Wolf stand on their own under random actions and earn the alive
+# bonus for up to 1000 steps; their first learned gait lunges about 1 m forward and falls within about
+# 100 steps, so their return and episode length FALL while their metres per episode rise. The progress
+# bar shows metres per episode (distance/<walker> in metrics.jsonl), and the run ends with a table of
+# each walker's return, metres and episode length. Walking gaits need longer runs (docs/training.md).
 model:
   kind: nervenet
   hidden: 64

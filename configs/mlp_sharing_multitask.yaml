@@ -21,7 +21,6 @@ ppo:
   lr: 3.0e-4
   lr_schedule: linear
   max_grad_norm: 5.0
-  target_kl: 0.01
   task_weighting: task
 train:
   total_steps: 5000000

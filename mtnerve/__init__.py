@@ -26,4 +26,13 @@ def __getattr__(name: str):
     raise AttributeError(f"module 'mtnerve' has no attribute {name!r}")
 
 
-__all__ = ["load_policy", "Morphology", "MorphologyError", "WalkerEnv", "WALKERS", "WALKER_SPECS", "env_id", "GENERIC_ENV_ID"]
+__all__ = [
+    "load_policy",
+    "Morphology",
+    "MorphologyError",
+    "WalkerEnv",
+    "WALKERS",
+    "WALKER_SPECS",
+    "env_id",
+    "GENERIC_ENV_ID",
+]

@@ -22,7 +22,10 @@ import numpy as np
 import torch
 
 from mtnerve.config import Config, config_from_dict
+from mtnerve.envs.group import task_morphologies
 from mtnerve.files import atomic_write_bytes, remove_torn_writes
+from mtnerve.models import build_model
+from mtnerve.ppo.normalizer import ObsNormalizer
 
 FORMAT = "mtnerve-checkpoint"
 VERSION = 1
@@ -90,7 +93,9 @@ def load_checkpoint(path: str | Path) -> dict[str, Any]:
                 "weights_only=False unless you trust where it came from"
             ) from None
         detail = next((line for line in lines if line.startswith("Unsupported")), type(exc).__name__)
-        raise CheckpointError(f"{path}: not a readable checkpoint (corrupt, or not written by torch.save): {detail}") from None
+        raise CheckpointError(
+            f"{path}: not a readable checkpoint (corrupt, or not written by torch.save): {detail}"
+        ) from None
     except Exception as exc:  # torn or foreign files
         raise CheckpointError(
             f"{path}: not a readable checkpoint (corrupt, or not written by torch.save): {type(exc).__name__}: {exc}"
@@ -138,16 +143,22 @@ def check_compatible(ckpt: dict[str, Any], cfg: Config, bodies) -> None:
     # What the saved normalisers, reward scaler and env states are shaped by, besides the bodies.
     saved, now = ckpt["config"], cfg.to_dict()
     fixed = [("env", "envs_per_walker"), ("ppo", "norm_obs"), ("ppo", "norm_reward")]
-    changed = [(f"{a}.{b}", saved.get(a, {}).get(b), now[a][b]) for a, b in fixed if saved.get(a, {}).get(b) != now[a][b]]
+    changed = [
+        (f"{a}.{b}", saved.get(a, {}).get(b), now[a][b]) for a, b in fixed if saved.get(a, {}).get(b) != now[a][b]
+    ]
     if changed:
         pairs = ", ".join(f"{k}: checkpoint {x!r} vs config {y!r}" for k, x, y in changed)
-        raise CheckpointError(f"{where}: the run cannot continue with {pairs}; its saved state was made for the checkpoint's")
+        raise CheckpointError(
+            f"{where}: the run cannot continue with {pairs}; its saved state was made for the checkpoint's"
+        )
     saved_bodies = [{k: v for k, v in b.items() if k != "source"} for b in ckpt["bodies"]]
     now_bodies = _describe_bodies(bodies)
     if saved_bodies != now_bodies:
         s = [(b["name"], b["obs_dim"], b["act_dim"]) for b in saved_bodies]
         n = [(b["name"], b["obs_dim"], b["act_dim"]) for b in now_bodies]
-        raise CheckpointError(f"{where}: the checkpoint's bodies (name, obs_dim, act_dim) {s} differ from the config's {n}")
+        raise CheckpointError(
+            f"{where}: the checkpoint's bodies (name, obs_dim, act_dim) {s} differ from the config's {n}"
+        )
 
 
 def load_policy_state(policy: torch.nn.Module, ckpt: dict[str, Any]) -> None:
@@ -163,10 +174,6 @@ def load_policy_state(policy: torch.nn.Module, ckpt: dict[str, Any]) -> None:
 
 def restore_policy(ckpt: dict[str, Any] | str | Path):
     """``(policy, obs_normalizer or None, config)`` rebuilt from a checkpoint (dict or path), in eval mode."""
-    from mtnerve.models import build_model
-    from mtnerve.ppo.normalizer import ObsNormalizer
-    from mtnerve.ppo.rollout import task_morphologies
-
     if not isinstance(ckpt, dict):
         ckpt = load_checkpoint(ckpt)
     cfg = config_from_dict(ckpt["config"])

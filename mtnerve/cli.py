@@ -1,14 +1,16 @@
 """The ``mtnerve`` command line. Subcommands register themselves in :func:`build_parser`.
 
-    mtnerve train --config configs/default.yaml [--run-dir DIR] [--total-steps N] [--seed S] [key=value ...]
-    mtnerve train --resume DIR [key=value ...]
-    mtnerve train --config F --init-from CKPT   (fine-tune from another run's weights)
-    mtnerve eval --checkpoint C (--env ID | --xml PATH) [--episodes N] [--seed S] [--mass-scale X] [--strength-scale Y]
+mtnerve train --config configs/default.yaml [--run-dir DIR] [--total-steps N] [--seed S] [key=value ...]
+mtnerve train --resume DIR [key=value ...]
+mtnerve train --config F --init-from CKPT   (fine-tune from another run's weights)
+torchrun --nproc_per_node=K -m mtnerve train --config F --run-dir DIR   (K data-parallel processes)
+mtnerve eval --checkpoint C (--env ID | --xml PATH) [--episodes N] [--seed S] [--mass-scale X] [--strength-scale Y]
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import time
 from pathlib import Path
@@ -43,6 +45,7 @@ def _add_train(sub: argparse._SubParsersAction) -> None:
 def _run_train(args: argparse.Namespace) -> int:
     from mtnerve.checkpoint import CheckpointError
     from mtnerve.config import load_config
+    from mtnerve.distributed import launched_world
     from mtnerve.morphology import MorphologyError
     from mtnerve.train import TrainingError, resume_config, train
 
@@ -59,13 +62,22 @@ def _run_train(args: argparse.Namespace) -> int:
             run_dir = args.resume
         else:
             cfg = load_config(args.config, overrides)
+            if args.run_dir is None and launched_world() > 1:
+                # Each rank would stamp its own time: they must agree on one directory.
+                raise ConfigError("--run-dir: a data-parallel run (torchrun) needs one given explicitly")
             run_dir = args.run_dir or RUNS_DIR / f"{args.config.stem}-{time.strftime('%Y%m%d-%H%M%S')}"
-        print(f"run dir: {run_dir}", file=sys.stderr)
+        if os.environ.get("RANK", "0") == "0":
+            print(f"run dir: {run_dir}", file=sys.stderr)
         result = train(cfg, run_dir, resume=args.resume is not None, init_from=args.init_from)
     except (ConfigError, CheckpointError, TrainingError, MorphologyError) as exc:
         print(f"mtnerve train: error: {exc}", file=sys.stderr)
         return 2 if isinstance(exc, ConfigError | MorphologyError) else 1
-    print(f"done: {result.global_step} env steps in {result.iteration} iterations; run dir {result.run_dir}", file=sys.stderr)
+    if os.environ.get("RANK", "0") != "0":
+        return 0
+    print(
+        f"done: {result.global_step} env steps in {result.iteration} iterations; run dir {result.run_dir}",
+        file=sys.stderr,
+    )
     return 0
 
 

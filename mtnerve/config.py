@@ -9,6 +9,7 @@ overrides (``ppo.lr=1e-4``) are applied to the raw mapping first and validated t
 from __future__ import annotations
 
 import dataclasses
+import inspect
 import math
 import os
 import re
@@ -21,8 +22,11 @@ from typing import Any
 
 import yaml
 
+from mtnerve.envs.group import task_names
+from mtnerve.envs.walker_env import WalkerEnv
+from mtnerve.fast.propagation import SUPPORTED, Variant
 from mtnerve.files import atomic_write_bytes
-from mtnerve.models.config import LAYER_LISTS, MODEL_CHOICES, MODEL_KINDS, ModelConfig, ignored_options
+from mtnerve.models.config import LAYER_LISTS, MLP_KINDS, MODEL_CHOICES, MODEL_KINDS, ModelConfig, ignored_options
 from mtnerve.walkers import WALKERS
 
 
@@ -32,21 +36,37 @@ class ConfigError(ValueError):
 
 @dataclass
 class PPOConfig:
-    """The PPO update. Defaults are NerveNet's (paper Table 4 and its code), see ``shared/facts/anchors.md``.
+    """The PPO update (the loss is written out in mtnerve/ppo/ppo.py). Defaults are NerveNet's (paper
+    Table 4 and its code).
 
     steps_per_env: control steps each environment collects per iteration; the batch is
         ``steps_per_env × envs_per_walker × number of bodies`` samples.
+    epochs: passes over the iteration's batch.
     minibatch_size: samples per gradient step; minibatches mix bodies and time steps, with the same
         number of samples of every body when the bodies have equal sample counts and the size is a
         multiple of the number of bodies (otherwise a random mix).
+    gamma: discount factor of the returns and of GAE.
+    gae_lambda: λ of generalised advantage estimation.
+    clip_coef: ε of the clipped surrogate, the ratio kept within ``1 ± ε`` (and the value clip's range
+        under ``clip_value_loss``).
+    clip_value_loss: clip the value update around the old values by ``clip_coef`` (PPO2 style).
+    ent_coef: weight of the entropy bonus in the loss.
+    vf_coef: weight of the value loss in the loss.
+    max_grad_norm: the gradients are clipped to this global norm before each Adam step.
+    lr: Adam's learning rate at the start of the run.
     lr_schedule: "linear" (anneal to 0 over the run), "kl_adaptive" (NerveNet: ÷1.5 when the
         iteration's KL > 2·target_kl, ×1.5 when < target_kl/2, within [lr_min, lr_max]) or "constant".
+    lr_min / lr_max: the bounds of the "kl_adaptive" schedule (no other schedule reads them).
+    target_kl: the KL the "kl_adaptive" schedule and ``kl_early_stop`` aim at (nothing else reads it).
     kl_early_stop: stop an iteration's epochs once the approximate KL exceeds 1.5·target_kl.
+    adam_eps: Adam's epsilon.
+    norm_adv: normalise the advantages over each minibatch to mean 0 and std 1.
     task_weighting: "task" (each body's mean loss weighted equally, as NerveNet averages per-task
         gradients) or "sample" (every sample weighted equally).
-    clip_value_loss: clip the value update around the old values by ``clip_coef`` (PPO2 style).
     norm_obs / norm_reward: observation normalisation per (node type, feature slot) and reward
         scaling per body by the running std of the discounted return.
+    obs_clip: normalised observations are clipped to ``±obs_clip`` (with ``norm_obs``).
+    reward_clip: scaled rewards are clipped to ``±reward_clip`` (with ``norm_reward``).
     """
 
     steps_per_env: int = 256
@@ -78,6 +98,9 @@ class PPOConfig:
 class EnvConfig:
     """The bodies trained on: bundled walkers by name and/or any MJCF files (tasks in that order).
 
+    walkers: bundled bodies by name (the five walkers, docs/bodies.md); each is one task.
+    xml_files: paths of MJCF files, each one more task on the generic env ``mtnerve/Walker-v0`` and
+        named by its file's stem; stored absolute.
     envs_per_walker: environments per body, the same for every body (equal timesteps per task).
     env_kwargs: keyword arguments passed to every environment (e.g. ``ctrl_cost``, ``mass_scale``).
     """
@@ -104,25 +127,33 @@ class TrainConfig:
         every environment (a multiple of ``env.num_envs``).
     checkpoint_every: iterations between checkpoints (one is always written at the end).
     keep_checkpoints: how many of the newest checkpoints stay on disk.
+    seed: seeds the weights, the action noise, the minibatch order and each environment's resets.
     torch_threads: ``torch.set_num_threads`` for the PPO update (and everything but the rollout).
         More than 1 pays only on an otherwise idle machine: each of the update's parallel regions
-        waits for its slowest thread, and beside one other busy process a 2-thread update ran
-        4.5–5.9× slower than a 1-thread one on a 2-CPU machine (``tools/bench_threads.py``).
+        waits for its slowest thread, so beside one other busy process a 2-thread update runs several
+        times slower than a 1-thread one (docs/benchmarks.md, ``tools/bench_threads.py``).
     rollout_threads: torch threads while collecting the rollout. Its forwards are small (one graph
-        per env) and gain nothing from more threads, while idle OpenMP workers spin against the
-        single-threaded MuJoCo stepping: with 2 update threads on the 2-core dev machine, a 1-thread
-        rollout made training 8% faster (``tools/bench_training.py --threads 2``).
+        per env) and gain nothing from more threads, while idle OpenMP workers spin against MuJoCo's
+        stepping threads; 1 is fastest.
     env_threads: threads stepping the environments: each body's envs are one MuJoCo ``Batch``
         stepped on this many threads (:class:`mtnerve.envs.batched.WalkerBatch`; envs that cannot
-        batch step on this many Python threads, :class:`mtnerve.ppo.rollout.EnvStepper`). The
+        batch step on this many Python threads, :class:`mtnerve.envs.group.EnvStepper`). The
         rollout is the same for any value. Worth setting to the number of cores the run may use.
-    progress: show a tqdm progress bar.
+    progress: show a progress bar (metres per episode of each body) and, at the end of the run, a
+        table of each body's return, metres and episode length (mtnerve/progress.py).
     precision: "float32", or "bfloat16" to run the default graph network's propagation (NerveNet,
         TreeNet; forward and backward) in the PPO update with bfloat16 matmuls and float32
         accumulation; states, weights and Adam stay float32, and everything else (input, output and
         value networks, other network variants, the MLP baselines, the rollout) exact float32 (see
         mtnerve/precision.py). Pays on CPUs with AMX / AVX512-BF16; on other AVX-512 CPUs it runs
         emulated and slower (the run warns), and without AVX-512 it changes nothing.
+    device: where the PPO update runs: "auto" (the GPU where torch sees one, else the CPU), "cpu",
+        "cuda" or "cuda:N". On a GPU the update runs in PyTorch ops (the C++ kernels are CPU-only);
+        under torchrun "cuda" means each rank's own GPU (``LOCAL_RANK``). Checkpoints are written on
+        the CPU, so a run continues or evaluates on either.
+    rollout_device: where the rollout's policy forwards run ("cpu", "auto", "cuda[:N]"): the CPU by
+        default, since one control step's forward is small and MuJoCo steps on the CPU; a copy of
+        the weights follows each update there when it differs from ``device``.
     """
 
     total_steps: int = 1_000_000
@@ -134,11 +165,20 @@ class TrainConfig:
     keep_checkpoints: int = 3
     progress: bool = True
     precision: str = "float32"
+    device: str = "auto"
+    rollout_device: str = "cpu"
 
 
 @dataclass
 class WandbConfig:
-    """Weights & Biases logging. ``mode`` None means: the ``WANDB_MODE`` env var, else "offline"."""
+    """Weights & Biases logging; a run's ``metrics.jsonl`` holds the same figures either way.
+
+    mode: "online", "offline" or "disabled"; null means the ``WANDB_MODE`` environment variable, else
+        "offline" (no account or network needed).
+    project: the wandb project.
+    entity: the wandb entity (user or team); null means wandb's default.
+    name: the wandb run name; null means the run directory's name.
+    """
 
     mode: str | None = None
     project: str = "mtnerve"
@@ -256,7 +296,17 @@ def _check_values(cfg: Config) -> None:
         need(getattr(p, key) > 0, f"ppo.{key}", f"must be positive, got {getattr(p, key)}")
     need(0.0 < p.gamma <= 1.0, "ppo.gamma", f"must be in (0, 1], got {p.gamma}")
     need(0.0 <= p.gae_lambda <= 1.0, "ppo.gae_lambda", f"must be in [0, 1], got {p.gae_lambda}")
-    for key in ("clip_coef", "lr", "lr_min", "lr_max", "target_kl", "adam_eps", "max_grad_norm", "obs_clip", "reward_clip"):
+    for key in (
+        "clip_coef",
+        "lr",
+        "lr_min",
+        "lr_max",
+        "target_kl",
+        "adam_eps",
+        "max_grad_norm",
+        "obs_clip",
+        "reward_clip",
+    ):
         v = getattr(p, key)
         need(math.isfinite(v) and v > 0, f"ppo.{key}", f"must be a positive number, got {v}")
     for key in ("ent_coef", "vf_coef"):
@@ -266,12 +316,16 @@ def _check_values(cfg: Config) -> None:
     choice(p.lr_schedule, ("linear", "kl_adaptive", "constant"), "ppo.lr_schedule")
     choice(p.task_weighting, ("task", "sample"), "ppo.task_weighting")
 
-    for i, w in enumerate(e.walkers):
-        choice(w, WALKERS, f"env.walkers[{i}]")
-    need(len(set(e.walkers)) == len(e.walkers), "env.walkers", f"names a walker twice: {e.walkers}")
-    from mtnerve.ppo.rollout import task_names  # the naming rule: a walker's name, or the file's stem
+    from mtnerve.bodies import body_name_error, parse_body_name
 
-    names = task_names(e)  # metrics are keyed by them (return/<name>), and so are checkpoints' bodies
+    for i, w in enumerate(e.walkers):
+        if parse_body_name(w) is None:  # a walker (the message lists them), else a family body (mtnerve.bodies)
+            choice(w, WALKERS, f"env.walkers[{i}]")
+        else:
+            error = body_name_error(w)
+            need(error is None, f"env.walkers[{i}]", str(error))
+    need(len(set(e.walkers)) == len(e.walkers), "env.walkers", f"names a walker twice: {e.walkers}")
+    names = task_names(e)  # a walker's name or the file's stem: metrics and checkpoints' bodies are keyed by them
     for i, x in enumerate(e.xml_files):
         need(Path(x).is_file(), f"env.xml_files[{i}]", f"no such MJCF file {x!r}")
         j = len(e.walkers) + i
@@ -280,14 +334,12 @@ def _check_values(cfg: Config) -> None:
     need(e.num_tasks > 0, "env.walkers", "no bodies to train on (env.walkers and env.xml_files are both empty)")
     need(e.envs_per_walker > 0, "env.envs_per_walker", f"must be positive, got {e.envs_per_walker}")
     if e.env_kwargs:
-        import inspect
-
-        from mtnerve.envs.walker_env import WalkerEnv
-
         # The options go to gym.make (its max_episode_steps) and on to WalkerEnv (its keyword-only
         # options); the rollout sets body_nodes and the env checker itself.
         params = inspect.signature(WalkerEnv.__init__).parameters
-        options = [k for k, param in params.items() if param.kind is inspect.Parameter.KEYWORD_ONLY and k != "body_nodes"]
+        options = [
+            k for k, param in params.items() if param.kind is inspect.Parameter.KEYWORD_ONLY and k != "body_nodes"
+        ]
         known = sorted([*options, "max_episode_steps"])
         for k in e.env_kwargs:
             need(k in known, f"env.env_kwargs.{k}", f"not an environment option; the options are {known}")
@@ -300,6 +352,10 @@ def _check_values(cfg: Config) -> None:
     need(t.keep_checkpoints > 0, "train.keep_checkpoints", f"must be positive, got {t.keep_checkpoints}")
     need(t.seed >= 0, "train.seed", f"must be non-negative, got {t.seed}")
     choice(t.precision, ("float32", "bfloat16"), "train.precision")
+    for key in ("device", "rollout_device"):
+        value = getattr(t, key)
+        need(re.fullmatch(r"auto|cpu|cuda(:\d+)?", value) is not None, f"train.{key}",
+             f"must be 'auto', 'cpu', 'cuda' or 'cuda:N', got {value!r}")  # fmt: skip
     if cfg.wandb.mode is not None:
         choice(cfg.wandb.mode, ("online", "offline", "disabled"), "wandb.mode")
 
@@ -378,16 +434,64 @@ def apply_overrides(data: dict[str, Any], overrides: list[str]) -> dict[str, Any
     return data
 
 
+def _given_keys(data: dict[str, Any], cfg: Config) -> set[str]:
+    """The dotted keys of the ``ppo`` and ``train`` sections that a config file or override sets. A
+    section that holds every one of its keys is a resolved config (a run's ``config.yaml``, a
+    checkpoint's), not something a person wrote: there only the values away from their defaults count,
+    so a resume or an eval does not repeat warnings about keys nobody set."""
+    given = set()
+    for section in ("ppo", "train"):
+        raw = data.get(section) or {}
+        names = [f.name for f in dataclasses.fields(getattr(cfg, section))]
+        if set(names) <= set(raw):
+            default = type(getattr(cfg, section))()
+            raw = {k for k in names if getattr(getattr(cfg, section), k) != getattr(default, k)}
+        given |= {f"{section}.{k}" for k in raw}
+    return given
+
+
+def ignored_run_options(cfg: Config, given: set[str]) -> list[tuple[str, str]]:
+    """``(key, why)`` for each PPO or train option in ``given`` that the chosen settings never read: a
+    run with it trains exactly as without it (the model options' counterpart is
+    :func:`mtnerve.models.config.ignored_options`)."""
+    p, t, m = cfg.ppo, cfg.train, cfg.model
+    rules = [
+        ("ppo.target_kl", p.lr_schedule != "kl_adaptive" and not p.kl_early_stop,
+         f"ppo.lr_schedule={p.lr_schedule!r} and ppo.kl_early_stop=false (only the kl_adaptive schedule and "
+         "the early stop read it)"),
+        ("ppo.lr_min", p.lr_schedule != "kl_adaptive", f"ppo.lr_schedule={p.lr_schedule!r} (only kl_adaptive reads it)"),
+        ("ppo.lr_max", p.lr_schedule != "kl_adaptive", f"ppo.lr_schedule={p.lr_schedule!r} (only kl_adaptive reads it)"),
+        ("ppo.obs_clip", not p.norm_obs, "ppo.norm_obs=false (it clips normalised observations)"),
+        ("ppo.reward_clip", not p.norm_reward, "ppo.norm_reward=false (it clips scaled rewards)"),
+        ("ppo.task_weighting", cfg.env.num_tasks == 1, "one body (both weightings give the same loss)"),
+        ("train.precision", t.precision == "bfloat16" and not _bf16_propagation(m),
+         f"model.kind={m.kind!r}" + ("" if m.kind in MLP_KINDS else " and this propagation variant")
+         + " (bfloat16 covers only the default graph propagation: one-Linear messages, mean or sum "
+         "aggregation, GRU updates; everything else runs in float32)"),
+    ]  # fmt: skip
+    return [(key, why) for key, ignored, why in rules if ignored and key in given]
+
+
+def _bf16_propagation(m: ModelConfig) -> bool:
+    """Whether ``train.precision=bfloat16`` reaches this model: a graph model whose propagation variant the
+    fused step lists (mtnerve/precision.py; the models decide the same way)."""
+    variant = Variant(m.message, tuple(m.message_layers), m.aggregation, m.update)
+    return m.kind not in MLP_KINDS and variant in SUPPORTED
+
+
 def config_from_dict(data: dict[str, Any] | None, overrides: list[str] | None = None) -> Config:
     """Build and validate a :class:`Config` from plain data (a parsed YAML file)."""
     data = apply_overrides(data or {}, overrides or [])
     cfg = _build(Config, data, "")
     _check_values(cfg)
+    for key, why in ignored_run_options(cfg, _given_keys(data, cfg)):
+        warnings.warn(f"{key} has no effect with {why}: the run trains the same as without it", stacklevel=2)
     unused = ignored_options(cfg.model)
     if unused:
         warnings.warn(
             f"model.{', model.'.join(unused)} {'has' if len(unused) == 1 else 'have'} no effect with "
-            f"model.kind={cfg.model.kind!r}" + (f", model.value={cfg.model.value!r}" if "value_readout" in unused else "")
+            f"model.kind={cfg.model.kind!r}"
+            + (f", model.value={cfg.model.value!r}" if "value_readout" in unused else "")
             + (f", model.message={cfg.model.message!r}" if cfg.model.message != "mlp" else "")
             + ": the run trains the same model as without "
             + ("it" if len(unused) == 1 else "them"),
@@ -397,6 +501,16 @@ def config_from_dict(data: dict[str, Any] | None, overrides: list[str] | None = 
     # checkpoints and `mtnerve eval` work from any directory.
     cfg.env.xml_files = [os.path.abspath(x) for x in cfg.env.xml_files]
     return cfg
+
+
+def check_world(cfg: Config, world: int) -> None:
+    """Refuse a data-parallel run of ``world`` processes that cannot split every body's envs evenly."""
+    n = cfg.env.envs_per_walker
+    if n % world:
+        raise ConfigError(
+            f"env.envs_per_walker: {n} envs per body do not divide over {world} processes (torchrun's "
+            f"--nproc_per_node × --nnodes); each process steps an equal share, so use a multiple of {world}"
+        )
 
 
 def _yaml_safe(obj: Any) -> Any:
@@ -436,6 +550,7 @@ __all__ = [
     "TrainConfig",
     "WandbConfig",
     "apply_overrides",
+    "check_world",
     "config_from_dict",
     "load_config",
     "save_config",

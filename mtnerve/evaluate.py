@@ -47,7 +47,9 @@ class EvalResult:
     checkpoint: str = ""
     model: str = ""
     dt: float = 0.0  # seconds per control step of the env
-    generic: bool = False  # mtnerve/Walker-v0 on an MJCF file with the default rule: no termination but non-finite states
+    generic: bool = (
+        False  # mtnerve/Walker-v0 on an MJCF file with the default rule: no termination but non-finite states
+    )
     extra: dict = field(default_factory=dict)
 
     @property
@@ -127,7 +129,11 @@ def make_eval_env(
     elif env_id == GENERIC_ENV_ID:
         raise EvalError(f"{GENERIC_ENV_ID} needs a body: give the MJCF file with --xml PATH")
     if env_id not in gym.registry:
-        known = sorted(k for k in gym.registry if k.startswith("mtnerve/"))
+        from mtnerve.bodies import FAMILIES, parse_body_name
+
+        # The family ids (one per size) would swamp the list: they are named by their pattern.
+        known = sorted(k for k in gym.registry if k.startswith("mtnerve/") and parse_body_name(k[8:-3]) is None)
+        known += [f"mtnerve/{f}-<N>-v0" for f in FAMILIES]
         raise EvalError(f"unknown env id {env_id!r}; mtnerve's ids are {known} (any MJCF body: --xml PATH)")
     if not gym.registry[env_id].entry_point.startswith("mtnerve."):  # type: ignore[union-attr]
         raise EvalError(
@@ -203,7 +209,9 @@ def evaluate(
     returns, lengths, distances = [], [], []
     try:
         for i in range(episodes):
-            r, n, d = run_episode(policy, env, seed + i, deterministic=deterministic, max_steps=max_steps, generator=gen)
+            r, n, d = run_episode(
+                policy, env, seed + i, deterministic=deterministic, max_steps=max_steps, generator=gen
+            )
             returns.append(r), lengths.append(n), distances.append(d)
     finally:
         env.close()
@@ -290,7 +298,9 @@ def run_eval(args: argparse.Namespace) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="mtnerve eval", description="Evaluate a checkpoint on a walker or any MJCF body.")
+    parser = argparse.ArgumentParser(
+        prog="mtnerve eval", description="Evaluate a checkpoint on a walker or any MJCF body."
+    )
     return run_eval(add_eval_arguments(parser).parse_args(argv))
 
 

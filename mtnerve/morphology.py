@@ -7,8 +7,9 @@ says, and the action vector is in MuJoCo's actuator order, each entry driving th
 :attr:`Morphology.action_nodes`.
 
 Node 0 is always the root (the torso with its unactuated root joints). Every actuated joint is one
-node of type ``joint``; with ``body_nodes=True`` every body below the root is a node of type ``body``
-as well, placed between the joint that moves it and the joints below it.
+node of type ``joint`` (and so is every joint the file declares passive, :data:`PASSIVE_JOINTS_TEXT`);
+with ``body_nodes=True`` every body below the root is a node of type ``body`` as well, placed between
+the joint that moves it and the joints below it.
 """
 
 from __future__ import annotations
@@ -35,6 +36,9 @@ BODY_FEATURES: tuple[str, ...] = ("one",)  # body nodes carry no observation, on
 NODE_FEATURES: dict[str, tuple[str, ...]] = {"root": ROOT_FEATURES, "joint": JOINT_FEATURES, "body": BODY_FEATURES}
 
 QVEL_CLIP = 10.0
+# A file may name joints below the root that no actuator drives (a crippled leg) in a custom text
+# element of this name; they are observed as joint nodes (mtnerve/bodies/centipede.py writes one).
+PASSIVE_JOINTS_TEXT = "mtnerve_passive_joints"
 
 # Name stems recognised in joint names, so that joints of the same kind across bodies (every thigh,
 # every foot...) can share an output network or log std.
@@ -144,7 +148,9 @@ class Morphology:
         for a in range(model.nu):
             if model.actuator_trntype[a] != mujoco.mjtTrn.mjTRN_JOINT:
                 trn = mujoco.mjtTrn(model.actuator_trntype[a]).name
-                raise fail(f"actuator {_label(model, 'actuator', a)} acts through {trn}; only joint actuators are supported")
+                raise fail(
+                    f"actuator {_label(model, 'actuator', a)} acts through {trn}; only joint actuators are supported"
+                )
             j = int(model.actuator_trnid[a, 0])
             if j in actuated:
                 raise fail(f"joint {_label(model, 'joint', j)} is driven by more than one actuator")
@@ -158,6 +164,7 @@ class Morphology:
                 stacklevel=3,
             )
         root_body = _find_root_body(model, actuated, fail)
+        passive = _declared_passive(model, root_body, actuated, fail)
         root_joints = [j for j in _body_joints(model, root_body) if j not in actuated]
         root_name = _name(model, "body", root_body)
         for j in range(model.njnt):
@@ -166,10 +173,11 @@ class Morphology:
                 continue  # another object of the scene (a ball, a target): simulated, not observed
             if model.jnt_type[j] == mujoco.mjtJoint.mjJNT_BALL:
                 raise fail(f"joint {_label(model, 'joint', j)} is a ball joint, which is not supported")
-            if j not in actuated and b != root_body:
+            if j not in actuated and j not in passive and b != root_body:
                 raise fail(
                     f"joint {_label(model, 'joint', j)} of body {_name(model, 'body', b)!r} has no actuator; "
-                    f"below the root body {root_name!r} every joint must be actuated"
+                    f"below the root body {root_name!r} every joint must be actuated (or named in the "
+                    f"file's <custom><text name={PASSIVE_JOINTS_TEXT!r}> as passive)"
                 )
         for j in actuated:
             if model.jnt_type[j] == mujoco.mjtJoint.mjJNT_FREE:
@@ -183,7 +191,7 @@ class Morphology:
                 continue
             parent = 0 if b == root_body else last_node_of_body[int(model.body_parentid[b])]
             for j in _body_joints(model, b):
-                if j in actuated:
+                if j in actuated or j in passive:  # a passive joint is observed like any joint, never driven
                     jname = _name(model, "joint", j)
                     nodes.append(Node(jname, "joint", joint_stem(jname), parent, b, j))
                     parent = len(nodes) - 1
@@ -416,6 +424,30 @@ def _is_descendant(model: mujoco.MjModel, body: int, ancestor: int) -> bool:
     return ancestor == 0
 
 
+def _declared_passive(model: mujoco.MjModel, root_body: int, actuated: dict[int, int], fail) -> set[int]:
+    """The joints the file declares passive: the space-separated names in its custom text element
+    :data:`PASSIVE_JOINTS_TEXT` (a crippled body's unpowered legs). They must be hinges or slides
+    below the root body without an actuator; they become joint nodes that no actuator drives."""
+    t = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_TEXT, PASSIVE_JOINTS_TEXT)
+    if t < 0:
+        return set()
+    adr, size = int(model.text_adr[t]), int(model.text_size[t])
+    text = bytes(model.text_data[adr : adr + size]).rstrip(b"\0").decode()
+    out: set[int] = set()
+    for name in text.split():
+        try:
+            j = model.joint(name).id
+        except KeyError:
+            raise fail(f"{PASSIVE_JOINTS_TEXT} names joint {name!r}, which the model does not have") from None
+        b = int(model.jnt_bodyid[j])
+        if j in actuated or b == root_body or not _is_descendant(model, b, root_body):
+            raise fail(f"{PASSIVE_JOINTS_TEXT} names joint {name!r}, which is actuated or not below the root body")
+        if int(model.jnt_type[j]) not in (int(mujoco.mjtJoint.mjJNT_HINGE), int(mujoco.mjtJoint.mjJNT_SLIDE)):
+            raise fail(f"{PASSIVE_JOINTS_TEXT} names joint {name!r}, which is not a hinge or slide")
+        out.add(j)
+    return out
+
+
 def _find_root_body(model: mujoco.MjModel, actuated: dict[int, int], fail) -> int:
     """The robot's root body (the torso): the top-level body whose subtree holds every actuated
     joint, or, where that body is a welded (jointless) mount, the first body below it that has
@@ -481,7 +513,9 @@ def _root_features(model: mujoco.MjModel, root_joints: list[int], fail) -> _Root
             continue
         found = _axis(model.jnt_axis[j])
         if found is None:
-            raise fail(f"root joint {_label(model, 'joint', j)} has axis {model.jnt_axis[j]}; only x/y/z axes are supported")
+            raise fail(
+                f"root joint {_label(model, 'joint', j)} has axis {model.jnt_axis[j]}; only x/y/z axes are supported"
+            )
         axis, sign = found
         if jt == mujoco.mjtJoint.mjJNT_SLIDE:
             kinds.append(f"slide_{axis}")

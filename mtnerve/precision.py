@@ -1,25 +1,10 @@
-"""The precision of the graph networks' propagation in the PPO update: exact float32, or bfloat16.
+"""The precision of the default graph propagation in the PPO update (``train.precision``): exact float32,
+or bfloat16 matmuls, set by :func:`matmul_precision` for the update only (the process-wide
+``torch.get_float32_matmul_precision()`` is never touched).
 
-``train.precision=bfloat16`` runs the message and GRU projections of the default NerveNet / TreeNet
-propagation steps (one-Linear messages, mean/sum aggregation, GRU; forward and backward) in bfloat16
-with float32 accumulation, on CPUs where oneDNN runs bfloat16 (:func:`bf16_units`); elsewhere it changes
-nothing. It pays only where the CPU has bf16 arithmetic of its own (AMX or AVX512-BF16,
-:func:`bf16_native`): an AVX-512 CPU without them (Skylake / Cascade Lake) runs the same path emulated,
-and there one update epoch took 5.06 s against 2.79 s in float32 (``tools/bench_update.py``,
-``bf16_update_speedup=0.55``); :func:`bf16_warning` says so at the start of such a run.
-On the fused C++ step the step's tables are bf16 (:mod:`mtnerve.models.kernels`); on its PyTorch-ops
-path the steps run under ``torch.autocast("cpu", torch.bfloat16)``. Node states, weights, gradients
-and Adam stay float32.
-
-Every other matmul stays exact float32: the input, output and value networks, the other network
-variants (attention, max aggregation, MLP messages or updates) and the MLP baselines, whose products
-are small. Through oneDNN's bf16 path (what ``torch.set_float32_matmul_precision
-("medium")`` selects, and an earlier ``train.precision`` used for every matmul) a ``(64, 64) @ (64, 64)``
-product took 22 µs on the 2-core AMX dev CPU against 9 µs in float32 MKL, and a ``(64, 17) @ (17, 64)``
-22 against 3 µs (``tools/bench_update.py``'s product lines). The rollout stays exact too: its matmuls are tiny (one graph per env).
-
-The setting is this module's own flag, set by :func:`matmul_precision` for the update only; the
-process-wide ``torch.get_float32_matmul_precision()`` is never touched.
+Under bfloat16 the fast backend's fused step keeps its tables in bf16 and the reference path runs under
+CPU autocast; states, weights, gradients and every other matmul stay float32. It pays only on CPUs with
+bf16 arithmetic of their own (:func:`bf16_native`); :func:`bf16_warning` says so elsewhere.
 """
 
 from __future__ import annotations
@@ -73,9 +58,11 @@ def bf16_warning(precision: str) -> str | None:
     if not bf16_units():
         return "train.precision=bfloat16: this CPU cannot run bfloat16 matmuls; the run is exact float32"
     if not bf16_native():
-        return ("train.precision=bfloat16: this CPU has no bfloat16 arithmetic of its own (AMX / AVX512-BF16), "
-                "so the update's bf16 matmuls run emulated and slower than float32; train.precision=float32 "
-                "is faster here")
+        return (
+            "train.precision=bfloat16: this CPU has no bfloat16 arithmetic of its own (AMX / AVX512-BF16), "
+            "so the update's bf16 matmuls run emulated and slower than float32; train.precision=float32 "
+            "is faster here"
+        )
     return None
 
 

@@ -277,7 +277,9 @@ def results_table(cell_rows: Sequence[dict], grid: Sequence[float] = DEFAULT_GRI
             continue
         base = by.get((ckpt, walker, 1.0, 1.0))
         ratio = r["mean"] / base["mean"] if base is not None and base["mean"] > 0 else math.nan
-        kinds = [("mass", m), ("strength", s)] if (m, s) == (1.0, 1.0) else [("mass", m)] if s == 1.0 else [("strength", s)]
+        kinds = (
+            [("mass", m), ("strength", s)] if (m, s) == (1.0, 1.0) else [("mass", m)] if s == 1.0 else [("strength", s)]
+        )
         for kind, factor in kinds:
             levels = STUDY_LEVELS.get(walker, {}).get(kind, ())
             in_study = study and factor in levels
@@ -340,11 +342,16 @@ def summary_markdown(rows: Sequence[dict], episodes: int, seed: int, max_steps: 
     for w in walkers:
         lv = STUDY_LEVELS.get(w)
         if lv:
-            lines.append(f"- {w}: mass {', '.join(f'{f:g}' for f in lv['mass'])}; strength {', '.join(f'{f:g}' for f in lv['strength'])}")
+            lines.append(
+                f"- {w}: mass {', '.join(f'{f:g}' for f in lv['mass'])}; strength {', '.join(f'{f:g}' for f in lv['strength'])}"
+            )
     lines.append("")
     nan = sorted({(r["label"], r["walker"]) for r in rows if math.isnan(r["ratio"])})
     if nan:
-        lines += ["Ratios left empty (unperturbed return not positive): " + ", ".join(f"{a} on {b}" for a, b in nan), ""]
+        lines += [
+            "Ratios left empty (unperturbed return not positive): " + ", ".join(f"{a} on {b}" for a, b in nan),
+            "",
+        ]
     return "\n".join(lines)
 
 

@@ -5,7 +5,10 @@ one batched policy forward per step (:mod:`mtnerve.ppo.rollout`), compute GAE fo
 once, run the PPO update, log one metrics row (``metrics.jsonl``, wandb, the progress bar), and
 every ``checkpoint_every`` iterations (and at the end) write a checkpoint. A run directory holds
 ``config.yaml`` (the resolved config), ``metrics.jsonl`` and ``checkpoints/``; ``resume=True``
-continues from its newest checkpoint and ends at the same total step count.
+continues from its newest checkpoint and ends at the same total step count. The steps are named
+functions over one :class:`Run` (:func:`build_run`, :func:`restore`, :func:`iterate`,
+:func:`save_run`, …); started by torchrun, each process is one rank of a data-parallel run
+(``docs/scaling.md``).
 """
 
 from __future__ import annotations
@@ -18,14 +21,16 @@ import secrets
 import sys
 import time
 from collections import deque
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
+from torch import Tensor
 from tqdm import tqdm
 
+from mtnerve import distributed
 from mtnerve.checkpoint import (
     CheckpointError,
     check_compatible,
@@ -37,15 +42,20 @@ from mtnerve.checkpoint import (
     save_checkpoint,
     set_rng_state,
 )
-from mtnerve.config import Config, config_from_dict, load_config, save_config
+from mtnerve.config import Config, check_world, config_from_dict, load_config, save_config
+from mtnerve.distributed import Comm, launched_world, rank_seed, resolve_device
+from mtnerve.envs.group import EnvStepper, Episode, TaskEnvs, build_tasks, reset_tasks, task_names
 from mtnerve.files import atomic_write_bytes
+from mtnerve.inference import init_from_checkpoint
 from mtnerve.models import build_model
-from mtnerve.ppo.buffer import RolloutBuffer
+from mtnerve.models.base import Policy
+from mtnerve.ppo.buffer import RolloutBuffer, TaskBatch
 from mtnerve.ppo.gae import compute_gae
 from mtnerve.ppo.normalizer import ObsNormalizer, RewardScaler
 from mtnerve.ppo.ppo import NonFiniteError, PPOUpdater
-from mtnerve.ppo.rollout import EnvStepper, TaskEnvs, collect_rollout, make_env_fn, task_names
+from mtnerve.ppo.rollout import RolloutTimes, collect_rollout
 from mtnerve.precision import bf16_warning, matmul_precision
+from mtnerve.progress import bar_text, summary_from_metrics
 
 EPISODE_WINDOW = 10  # per-walker returns are the mean of the last this-many finished episodes
 
@@ -91,15 +101,6 @@ class MetricsLog:
             f.flush()
 
 
-def bar_names(names: list[str], width: int = 6) -> dict[str, str]:
-    """Each body's label in the progress bar: its first ``width`` characters, or the whole name for
-    every body where two of those prefixes would be the same (a dict keyed by label would drop one)."""
-    short = [name[:width] for name in names]
-    if len(set(short)) < len(short):
-        short = list(names)
-    return dict(zip(names, short))
-
-
 def _finite_or_none(x: float) -> float | None:
     return None if x is None or not math.isfinite(x) else float(x)
 
@@ -132,6 +133,364 @@ def _wandb_run(cfg: Config, run_dir: Path):
         ) from None
 
 
+# ---------------------------------------------------------------------- the run's state
+class EpisodeWindows:
+    """The last :data:`EPISODE_WINDOW` finished episodes of every body: returns, lengths, distances (torso x, m)."""
+
+    def __init__(self, num_tasks: int) -> None:
+        self.returns = [deque(maxlen=EPISODE_WINDOW) for _ in range(num_tasks)]
+        self.lengths = [deque(maxlen=EPISODE_WINDOW) for _ in range(num_tasks)]
+        self.distances = [deque(maxlen=EPISODE_WINDOW) for _ in range(num_tasks)]
+
+    def add(self, episodes: list[Episode]) -> None:
+        for ep in episodes:
+            self.returns[ep.task].append(ep.ret)
+            self.lengths[ep.task].append(ep.length)
+            self.distances[ep.task].append(ep.distance)
+
+    def row(self, names: list[str]) -> dict[str, float | None]:
+        """``return/<name>``, ``length/<name>``, ``distance/<name>``: each window's mean (None while empty)."""
+        out: dict[str, float | None] = {}
+        for name, w, lw, dw in zip(names, self.returns, self.lengths, self.distances):
+            out[f"return/{name}"] = float(np.mean(w)) if w else None
+            out[f"length/{name}"] = float(np.mean(lw)) if lw else None
+            out[f"distance/{name}"] = float(np.mean(dw)) if dw else None
+        return out
+
+    def state_dict(self) -> dict[str, list[list[float]]]:
+        return {
+            "episode_returns": [list(w) for w in self.returns],
+            "episode_lengths": [list(w) for w in self.lengths],
+            "episode_distances": [list(w) for w in self.distances],
+        }
+
+    def load_state_dict(self, ckpt: dict[str, Any]) -> None:
+        empty = [[] for _ in self.returns]
+        for windows, key in (
+            (self.returns, "episode_returns"),
+            (self.lengths, "episode_lengths"),
+            (self.distances, "episode_distances"),
+        ):
+            for w, saved in zip(windows, ckpt.get(key, empty)):
+                w.extend(saved)
+
+
+@dataclass
+class Run:
+    """Everything one process of a run holds: its share of the envs (``envs`` per body of the
+    config's ``envs_per_walker``, all of them in a one-process run), the policy on the update's
+    device (and its copy on the rollout's, where that differs), optimiser, normalisers, rollout
+    buffer and counters. Step counts are the whole run's, summed over all processes."""
+
+    cfg: Config
+    run_dir: Path
+    comm: Comm
+    device: torch.device
+    names: list[str]
+    tasks: list[TaskEnvs]
+    stepper: EnvStepper
+    policy: Policy
+    rollout_policy: Policy
+    rollout_device: torch.device
+    updater: PPOUpdater
+    obs_norm: ObsNormalizer | None
+    reward_scaler: RewardScaler | None
+    buffer: RolloutBuffer
+    episodes: EpisodeWindows
+    envs: int
+    iteration: int = 0
+    global_step: int = 0
+    seconds_before: float = 0.0  # training time of earlier sessions of a resumed run
+    clock: float = field(default_factory=time.perf_counter)  # when this session's training started
+
+    @property
+    def num_envs(self) -> int:
+        """Environments of the whole run, over all bodies and processes."""
+        return self.cfg.env.num_envs
+
+    @property
+    def steps_per_env_total(self) -> int:
+        return math.ceil(self.cfg.train.total_steps / self.num_envs)
+
+    @property
+    def total_steps(self) -> int:
+        """``train.total_steps`` rounded up to whole control steps of every env."""
+        return self.steps_per_env_total * self.num_envs
+
+    @property
+    def first_env(self) -> int:
+        """The run-wide index of this process's first env of each body."""
+        return self.comm.rank * self.envs
+
+
+def build_run(cfg: Config, run_dir: Path, comm: Comm, device: torch.device, rollout_device: torch.device) -> Run:
+    """The bodies, this process's envs, policy, optimiser, normalisers and buffer of a fresh run."""
+    m = cfg.env.envs_per_walker // comm.world
+    tasks = build_tasks(cfg.env, cfg.model.body_nodes, cfg.train.env_threads, envs=m)
+    morphs = [t.morphology for t in tasks]
+    policy = build_model(cfg.model, morphs).to(device)
+    updater = PPOUpdater(policy, cfg.ppo, comm, m)
+    p = cfg.ppo
+    obs_norm = ObsNormalizer(clip=p.obs_clip) if p.norm_obs else None
+    reward_scaler = RewardScaler(len(tasks), m, p.gamma, p.reward_clip) if p.norm_reward else None
+    buffer = RolloutBuffer(p.steps_per_env, m, [b.obs_dim for b in morphs], [b.act_dim for b in morphs])
+    rollout_policy = policy
+    if rollout_device != device:
+        with torch.random.fork_rng(devices=[]):  # its initial weights are overwritten: draw nothing from the run's RNG
+            rollout_policy = build_model(cfg.model, morphs).to(rollout_device)
+        rollout_policy.load_state_dict(policy.state_dict())
+    return Run(
+        cfg, run_dir, comm, device, task_names(cfg.env), tasks, EnvStepper(tasks, cfg.train.env_threads), policy,
+        rollout_policy, rollout_device, updater, obs_norm, reward_scaler, buffer, EpisodeWindows(len(tasks)), m,
+    )  # fmt: skip
+
+
+def seed_everything(seed: int) -> None:
+    random.seed(seed)
+    np.random.seed(seed)
+    torch.manual_seed(seed)
+
+
+# ---------------------------------------------------------------------- starting and continuing
+def open_run(run_dir: Path, resume: bool, comm: Comm) -> dict[str, Any] | None:
+    """The checkpoint a resumed run continues from (None for a new run), after refusing a resume with
+    nothing to continue, a new run over an existing one, or a resume with another number of processes."""
+    if not resume:
+        if list_checkpoints(run_dir):
+            raise TrainingError(f"{run_dir} already holds a run with checkpoints; continue it with --resume {run_dir}")
+        return None
+    ckpt_path = latest_checkpoint(run_dir)
+    if ckpt_path is None:
+        raise CheckpointError(
+            f"{run_dir}: nothing to resume, no checkpoint in {run_dir / 'checkpoints'} (a run stopped before "
+            "its first checkpoint, every train.checkpoint_every iterations, kept nothing: start it again from its config)"
+        )
+    ckpt = load_checkpoint(ckpt_path)
+    saved = int(ckpt.get("world_size", 1))
+    if saved != comm.world:
+        raise CheckpointError(
+            f"{ckpt_path}: the run was trained by {saved} process{'es' * (saved > 1)} (torchrun --nproc_per_node "
+            f"× --nnodes), this resume has {comm.world}; continue it with {saved} (each holds its envs' and RNGs' state)"
+        )
+    return ckpt
+
+
+def restore(run: Run, ckpt: dict[str, Any]) -> None:
+    """Continue from ``ckpt``: weights, optimiser, normalisers, RNGs, episode windows, counters."""
+    check_compatible(ckpt, run.cfg, [t.morphology for t in run.tasks])
+    load_policy_state(run.policy, ckpt)
+    if run.rollout_policy is not run.policy:
+        load_policy_state(run.rollout_policy, ckpt)
+    run.updater.load_state_dict(ckpt["updater"])
+    if run.obs_norm is not None:
+        run.obs_norm.load_state_dict(ckpt["obs_normalizer"])
+    if run.reward_scaler is not None:
+        run.reward_scaler.load_state_dict(rank_share_of_scaler(ckpt["reward_scaler"], run))
+    set_rng_state(ckpt["rank_rng"][run.comm.rank] if run.comm.world > 1 else ckpt["rng"])
+    run.episodes.load_state_dict(ckpt)
+    run.iteration, run.global_step = int(ckpt["iteration"]), int(ckpt["global_step"])
+    run.seconds_before = float(ckpt.get("train_seconds", 0.0))
+
+
+def start_fresh(run: Run, init_from: str | Path | None, created: bool) -> None:
+    """A new run: optionally its weights (and observation statistics) from another run's checkpoint."""
+    if init_from is None:
+        return
+    try:
+        report = init_from_checkpoint(run.policy, init_from, run.obs_norm)
+    except Exception:
+        if created and run.comm.main and not any(run.run_dir.iterdir()):
+            run.run_dir.rmdir()  # a refused --init-from leaves no run behind
+        raise
+    if run.rollout_policy is not run.policy:
+        run.rollout_policy.load_state_dict(run.policy.state_dict())
+    if run.comm.main:
+        print(
+            f"initialised from {report.path}: {len(report.loaded)} tensors copied, fresh: {report.skipped}",
+            file=sys.stderr,
+        )
+
+
+def reset_envs(run: Run, ckpt: dict[str, Any] | None) -> None:
+    """Start every env: where the checkpoint holds env states, exactly where it left them (so a resumed
+    run computes what the uninterrupted run would have); otherwise fresh episodes, reseeded from the
+    iteration (checkpoints from before env states were saved must not replay the first episodes)."""
+    reset_tasks(run.tasks, run.cfg.train.seed * 1_000_003 + run.iteration * 7919, run.first_env)
+    if ckpt is not None and ckpt.get("envs") is not None:
+        for task, saved in zip(run.tasks, ckpt["envs"], strict=True):
+            task.load_state_dict(rank_share_of_envs(saved, run))
+
+
+# ---------------------------------------------------------------------- one process's share of saved state
+def rank_share_of_envs(saved: dict[str, Any], run: Run) -> dict[str, Any]:
+    """A checkpoint's env state of one body (all the run's envs, in run-wide order) → this process's share."""
+    if run.comm.world == 1:
+        return saved
+    lo, hi = run.first_env, run.first_env + run.envs
+    return {k: v[lo:hi] for k, v in saved.items()}
+
+
+def rank_share_of_scaler(saved: dict[str, Any], run: Run) -> dict[str, Any]:
+    """A checkpoint's reward scaler (``returns`` of every env of the run, ``(tasks · n,)``) → this process's."""
+    if run.comm.world == 1 or saved.get("returns") is None:
+        return saved
+    returns = saved["returns"].view(len(run.tasks), -1)[:, run.first_env : run.first_env + run.envs]
+    return {**saved, "returns": returns.reshape(-1).clone()}
+
+
+def gather_envs(run: Run) -> tuple[list[dict[str, Any]], Tensor | None, list[dict[str, Any]]]:
+    """Every process's env states (per body, in run-wide env order), reward-scaler returns
+    ``(tasks · n,)`` and RNG states (in rank order): what a checkpoint holds of each process."""
+    mine = {
+        "envs": [task.state_dict() for task in run.tasks],
+        "returns": run.reward_scaler.returns.view(len(run.tasks), -1) if run.reward_scaler is not None else None,
+        "rng": rng_state(),
+    }
+    parts = run.comm.gather_objects(mine)
+    envs = [
+        {k: torch.cat([p["envs"][i][k] for p in parts]) if k != "envs" else [e for p in parts for e in p["envs"][i]["envs"]]
+         for k in parts[0]["envs"][i]}
+        for i in range(len(run.tasks))
+    ] if run.comm.world > 1 else mine["envs"]  # fmt: skip
+    returns = None
+    if run.reward_scaler is not None:
+        returns = torch.cat([p["returns"] for p in parts], dim=1).reshape(-1)  # (tasks, K·m): run-wide env order
+    return envs, returns, [p["rng"] for p in parts]
+
+
+def save_run(run: Run) -> Path | None:
+    """Write a checkpoint (rank 0; every process takes part in gathering its envs' state). Tensors are
+    moved to the CPU, so the checkpoint loads on any machine."""
+    envs, returns, rngs = gather_envs(run)
+    if not run.comm.main:
+        return None
+    scaler = run.reward_scaler.state_dict() if run.reward_scaler is not None else None
+    if scaler is not None:
+        scaler["returns"] = returns
+    state = {
+        "iteration": run.iteration,
+        "global_step": run.global_step,
+        "config": run.cfg.to_dict(),
+        "bodies": [t.morphology.describe() for t in run.tasks],
+        "policy": to_cpu(run.policy.state_dict()),
+        "obs_normalizer": run.obs_norm.state_dict() if run.obs_norm is not None else None,
+        "reward_scaler": scaler,
+        "updater": to_cpu(run.updater.state_dict()),
+        "rng": rngs[0],
+        **run.episodes.state_dict(),
+        "envs": envs,
+        "train_seconds": run.seconds_before + (time.perf_counter() - run.clock),
+        "world_size": run.comm.world,
+    }
+    if run.comm.world > 1:
+        state["rank_rng"] = rngs
+    return save_checkpoint(state, run.run_dir, run.iteration, run.cfg.train.keep_checkpoints)
+
+
+def to_cpu(obj: Any) -> Any:
+    """``obj`` (nested dicts, lists, tuples) with every tensor on the CPU (CPU tensors are kept as they are)."""
+    if isinstance(obj, Tensor):
+        return obj.cpu()
+    if isinstance(obj, dict):
+        return {k: to_cpu(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return type(obj)(to_cpu(v) for v in obj)
+    return obj
+
+
+# ---------------------------------------------------------------------- one iteration
+@dataclass
+class IterationResult:
+    stats: dict[str, float]
+    times: RolloutTimes
+    episodes: list[Episode]  # finished in this iteration, in every process
+    update_s: float
+    lr: float
+
+
+def collect(run: Run, steps: int) -> tuple[RolloutTimes, list[Episode]]:
+    """This process's rollout of ``steps`` control steps into ``run.buffer``; the finished episodes of
+    every process. A data-parallel run then merges every rank's normaliser statistics (each rank
+    normalised with the statistics at the rollout's start plus its own observations)."""
+    t = run.cfg.train
+    sharded = run.comm.world > 1
+    if sharded:
+        for norm in (run.obs_norm, run.reward_scaler):
+            if norm is not None:
+                norm.open_tally()
+    torch.set_num_threads(t.rollout_threads)
+    times = collect_rollout(run.rollout_policy, run.tasks, run.buffer, run.obs_norm, run.reward_scaler, steps,
+                            run.stepper, run.rollout_device)  # fmt: skip
+    torch.set_num_threads(t.torch_threads)
+    if not sharded:
+        return times, times.episodes
+    for norm in (run.obs_norm, run.reward_scaler):
+        if norm is not None:
+            norm.merge_tally(lambda x: torch.stack(run.comm.gather(x)).sum(0))  # in rank order: the same on every rank
+    return times, [ep for part in run.comm.gather_objects(times.episodes) for ep in part]
+
+
+def advantages(run: Run, steps: int) -> None:
+    """GAE of the buffer's first ``steps`` rows (per env, so a process needs only its own envs)."""
+    b, p = run.buffer, run.cfg.ppo
+    adv, ret = compute_gae(b.rewards[:steps], b.values[:steps], b.terminated[:steps], b.truncated[:steps],
+                           b.final_values[:steps], b.last_values, p.gamma, p.gae_lambda)  # fmt: skip
+    b.advantages[:steps], b.returns[:steps] = adv, ret
+
+
+def update(run: Run) -> dict[str, float]:
+    """The PPO update on the buffer's samples, on ``run.device``; the rollout's copy of the policy follows."""
+    batches = run.buffer.task_batches()
+    if run.device.type != "cpu":
+        batches = [TaskBatch(**{f.name: getattr(b, f.name).to(run.device) for f in fields(b)}) for b in batches]
+    try:
+        with matmul_precision(run.cfg.train.precision):  # the update only: see mtnerve/precision.py
+            stats = run.updater.update(batches)
+    except NonFiniteError as exc:
+        last = latest_checkpoint(run.run_dir)
+        raise TrainingError(
+            f"training stopped at iteration {run.iteration + 1} (global step {run.global_step}): {exc}. "
+            f"Last good checkpoint: {last or 'none written yet'}"
+        ) from None
+    if run.rollout_policy is not run.policy:
+        run.rollout_policy.load_state_dict(run.policy.state_dict())
+    return stats
+
+
+def iterate(run: Run) -> IterationResult:
+    """One iteration: rollout, GAE, update; advances the run's counters and episode windows."""
+    # From the steps done, not the iteration count: a run extended after a short last iteration
+    # (--resume with a larger total) still ends at its new total.
+    steps = min(run.cfg.ppo.steps_per_env, run.steps_per_env_total - run.global_step // run.num_envs)
+    lr = run.updater.start_iteration(run.global_step / run.total_steps)
+    times, episodes = collect(run, steps)
+    advantages(run, steps)
+    t_update = time.perf_counter()
+    stats = update(run)
+    update_s = time.perf_counter() - t_update
+    run.iteration += 1
+    run.global_step += steps * run.num_envs
+    run.episodes.add(episodes)
+    return IterationResult(stats, times, episodes, update_s, lr)
+
+
+def metrics_row(run: Run, it: IterationResult, elapsed: float, steps_done: int) -> dict[str, Any]:
+    """The iteration's row of ``metrics.jsonl``: counters, episode windows, update statistics, speed and times."""
+    row: dict[str, Any] = {"global_step": run.global_step, "iteration": run.iteration}
+    row.update(run.episodes.row(run.names))
+    row["episodes"] = len(it.episodes)
+    for k in ("policy_loss", "value_loss", "entropy", "approx_kl", "clipfrac", "explained_variance", "grad_norm"):
+        row[k] = _finite_or_none(it.stats[k])
+    row["lr"] = it.lr
+    row["epochs"] = it.stats["epochs"]
+    row["sps"] = steps_done / elapsed
+    row["time/env_s"] = it.times.env_s
+    row["time/policy_s"] = it.times.policy_s
+    row["time/update_s"] = it.update_s
+    row["time/total_s"] = run.seconds_before + (time.perf_counter() - run.clock)  # over all sessions of the run
+    return row
+
+
 # ---------------------------------------------------------------------- the loop
 def train(
     cfg: Config,
@@ -147,200 +506,88 @@ def train(
     a stopped run continues with ``resume=True``. ``init_from`` starts a new run from the weights
     (and observation statistics) of another run's checkpoint whose names and shapes match — the
     shared propagation and output weights of a graph model carry over to new bodies (fine-tuning).
+    Started by torchrun with several processes, this process is one rank of a data-parallel run
+    (:mod:`mtnerve.ppo.data_parallel`); rank 0 writes the run directory.
     """
     if resume and init_from is not None:
         raise TrainingError("--init-from starts a new run; a resumed run already has its weights")
-    run_dir = Path(run_dir)
+    device = resolve_device(cfg.train.device, "train.device")
+    rollout_device = resolve_device(cfg.train.rollout_device, "train.rollout_device")
+    check_world(cfg, launched_world())
+    joined = not torch.distributed.is_initialized()
+    comm = distributed.start(device)
+    try:
+        return _train(cfg, Path(run_dir), comm, device, rollout_device, resume, max_iterations, init_from)
+    finally:
+        if joined:
+            distributed.stop()
+
+
+def _train(
+    cfg: Config, run_dir: Path, comm: Comm, device: torch.device, rollout_device: torch.device, resume: bool,
+    max_iterations: int | None, init_from: str | Path | None,
+) -> TrainResult:  # fmt: skip
     torch.set_num_threads(cfg.train.torch_threads)
-    ckpt = None
-    if resume:
-        ckpt_path = latest_checkpoint(run_dir)
-        if ckpt_path is None:
-            raise CheckpointError(
-                f"{run_dir}: nothing to resume, no checkpoint in {run_dir / 'checkpoints'} (a run stopped before "
-                "its first checkpoint, every train.checkpoint_every iterations, kept nothing: start it again from its config)"
-            )
-        ckpt = load_checkpoint(ckpt_path)
-    elif list_checkpoints(run_dir):
-        raise TrainingError(f"{run_dir} already holds a run with checkpoints; continue it with --resume {run_dir}")
+    ckpt = open_run(run_dir, resume, comm)
     created = not run_dir.exists()
-    run_dir.mkdir(parents=True, exist_ok=True)
-
-    random.seed(cfg.train.seed)
-    np.random.seed(cfg.train.seed)
-    torch.manual_seed(cfg.train.seed)
-
-    if (warning := bf16_warning(cfg.train.precision)) is not None:
+    comm.barrier()  # every rank has looked at the run dir before rank 0 changes it
+    if comm.main:
+        run_dir.mkdir(parents=True, exist_ok=True)
+    seed_everything(cfg.train.seed)  # on every rank: the same initial weights
+    if comm.main and (warning := bf16_warning(cfg.train.precision)) is not None:
         print(f"mtnerve: {warning}", file=sys.stderr)
 
-    # --- bodies, policy, optimiser, normalisers
-    names = task_names(cfg.env)
-    short = bar_names(names)
-    n, T = cfg.env.envs_per_walker, cfg.ppo.steps_per_env
-    tasks = [TaskEnvs([make_env_fn(cfg.env, i, cfg.model.body_nodes)] * n, threads=cfg.train.env_threads) for i in range(len(names))]
-    morphs = [t.morphology for t in tasks]
-    policy = build_model(cfg.model, morphs)
-    updater = PPOUpdater(policy, cfg.ppo)
-    obs_norm = ObsNormalizer(clip=cfg.ppo.obs_clip) if cfg.ppo.norm_obs else None
-    reward_scaler = RewardScaler(len(tasks), n, cfg.ppo.gamma, cfg.ppo.reward_clip) if cfg.ppo.norm_reward else None
-    buffer = RolloutBuffer(T, n, [m.obs_dim for m in morphs], [m.act_dim for m in morphs])
-    windows = [deque(maxlen=EPISODE_WINDOW) for _ in names]
-    length_windows = [deque(maxlen=EPISODE_WINDOW) for _ in names]
-    distance_windows = [deque(maxlen=EPISODE_WINDOW) for _ in names]  # torso x travelled, metres
-
-    E = len(tasks) * n
-    steps_per_env_total = math.ceil(cfg.train.total_steps / E)
-    total_steps = steps_per_env_total * E  # rounded up to whole control steps of every env
-    iteration, global_step = 0, 0
-    seconds_before = 0.0  # training time of earlier sessions of a resumed run
-
-    metrics = MetricsLog(run_dir / "metrics.jsonl")
+    run = build_run(cfg, run_dir, comm, device, rollout_device)
+    metrics = MetricsLog(run_dir / "metrics.jsonl") if comm.main else None
     if ckpt is not None:
-        check_compatible(ckpt, cfg, morphs)
-        load_policy_state(policy, ckpt)
-        updater.load_state_dict(ckpt["updater"])
-        if obs_norm is not None:
-            obs_norm.load_state_dict(ckpt["obs_normalizer"])
-        if reward_scaler is not None:
-            reward_scaler.load_state_dict(ckpt["reward_scaler"])
-        set_rng_state(ckpt["rng"])
-        for w, lw, saved, saved_len in zip(windows, length_windows, ckpt["episode_returns"], ckpt["episode_lengths"]):
-            w.extend(saved), lw.extend(saved_len)
-        for dw, saved in zip(distance_windows, ckpt.get("episode_distances", [[] for _ in names])):
-            dw.extend(saved)
-        iteration, global_step = int(ckpt["iteration"]), int(ckpt["global_step"])
-        seconds_before = float(ckpt.get("train_seconds", 0.0))
-        save_config(cfg, run_dir / "config.yaml")  # only now: a refused resume leaves the run as it was
-        metrics.truncate_after(global_step)
-        if global_step >= total_steps:
-            print(f"mtnerve: the run already has {global_step} env steps, train.total_steps is "
-                  f"{cfg.train.total_steps}: nothing to train (a larger --total-steps extends it)", file=sys.stderr)  # fmt: skip
+        restore(run, ckpt)
+        if metrics is not None:
+            save_config(cfg, run_dir / "config.yaml")  # only now: a refused resume leaves the run as it was
+            metrics.truncate_after(run.global_step)
+            if run.global_step >= run.total_steps:
+                print(f"mtnerve: the run already has {run.global_step} env steps, train.total_steps is "
+                      f"{cfg.train.total_steps}: nothing to train (a larger --total-steps extends it)", file=sys.stderr)  # fmt: skip
     else:
-        if metrics.path.exists():
+        if metrics is not None and metrics.path.exists():
             metrics.path.unlink()
-        if init_from is not None:
-            from mtnerve.inference import init_from_checkpoint
+        start_fresh(run, init_from, created)
+        if metrics is not None:
+            save_config(cfg, run_dir / "config.yaml")
+        if comm.rank > 0:
+            seed_everything(rank_seed(cfg.train.seed, comm.rank))  # each rank's own exploration noise
+    reset_envs(run, ckpt)
 
-            try:
-                report = init_from_checkpoint(policy, init_from, obs_norm)
-            except Exception:
-                if created and not any(run_dir.iterdir()):
-                    run_dir.rmdir()  # a refused --init-from leaves no run behind
-                raise
-            print(
-                f"initialised from {report.path}: {len(report.loaded)} tensors copied, fresh: {report.skipped}",
-                file=sys.stderr,
-            )
-        save_config(cfg, run_dir / "config.yaml")
-
-    def checkpoint() -> Path:
-        state = {
-            "iteration": iteration,
-            "global_step": global_step,
-            "config": cfg.to_dict(),
-            "bodies": [m.describe() for m in morphs],
-            "policy": policy.state_dict(),
-            "obs_normalizer": obs_norm.state_dict() if obs_norm is not None else None,
-            "reward_scaler": reward_scaler.state_dict() if reward_scaler is not None else None,
-            "updater": updater.state_dict(),
-            "rng": rng_state(),
-            "episode_returns": [list(w) for w in windows],
-            "episode_lengths": [list(w) for w in length_windows],
-            "episode_distances": [list(w) for w in distance_windows],
-            "envs": [task.state_dict() for task in tasks],
-            "train_seconds": seconds_before + (time.perf_counter() - start_time),
-        }
-        return save_checkpoint(state, run_dir, iteration, cfg.train.keep_checkpoints)
-
-    # A resumed run continues every environment exactly where the checkpoint left it (so it computes
-    # what the uninterrupted run would have). Checkpoints from before env states were saved restart
-    # the envs from fresh episodes, reseeded from the iteration so they do not replay the first ones.
-    env_seed = cfg.train.seed * 1_000_003 + iteration * 7919
-    for i, task in enumerate(tasks):
-        task.reset(seed=env_seed + 1000 * i)
-    if ckpt is not None and ckpt.get("envs") is not None:
-        for task, saved in zip(tasks, ckpt["envs"], strict=True):
-            task.load_state_dict(saved)
-
-    stepper = EnvStepper(tasks, cfg.train.env_threads)
-    wb = _wandb_run(cfg, run_dir)
-    bar = tqdm(total=total_steps, initial=global_step, unit="step", disable=not cfg.train.progress, dynamic_ncols=True)
-    start_time, start_step = time.perf_counter(), global_step
+    wb = _wandb_run(cfg, run_dir) if comm.main else None
+    bar = tqdm(total=run.total_steps, initial=run.global_step, unit="step", disable=not (cfg.train.progress and comm.main),
+               dynamic_ncols=True)  # fmt: skip
+    run.clock = time.perf_counter()
     row: dict[str, Any] = {}
     done_here = 0
     try:
-        while global_step < total_steps and (max_iterations is None or done_here < max_iterations):
+        while run.global_step < run.total_steps and (max_iterations is None or done_here < max_iterations):
             t_iter = time.perf_counter()
-            # From the steps done, not the iteration count: a run extended after a short last iteration
-            # (--resume with a larger total) still ends at its new total.
-            steps = min(T, steps_per_env_total - global_step // E)
-            lr = updater.start_iteration(global_step / total_steps)
-            torch.set_num_threads(cfg.train.rollout_threads)
-            times = collect_rollout(policy, tasks, buffer, obs_norm, reward_scaler, steps, stepper)
-            torch.set_num_threads(cfg.train.torch_threads)
-            adv, ret = compute_gae(
-                buffer.rewards[:steps],
-                buffer.values[:steps],
-                buffer.terminated[:steps],
-                buffer.truncated[:steps],
-                buffer.final_values[:steps],
-                buffer.last_values,
-                cfg.ppo.gamma,
-                cfg.ppo.gae_lambda,
-            )
-            buffer.advantages[:steps], buffer.returns[:steps] = adv, ret
-            t_update = time.perf_counter()
-            try:
-                with matmul_precision(cfg.train.precision):  # the update only: see mtnerve/precision.py
-                    stats = updater.update(buffer.task_batches())
-            except NonFiniteError as exc:
-                last = latest_checkpoint(run_dir)
-                raise TrainingError(
-                    f"training stopped at iteration {iteration + 1} (global step {global_step}): {exc}. "
-                    f"Last good checkpoint: {last or 'none written yet'}"
-                ) from None
-            update_s = time.perf_counter() - t_update
-            iteration += 1
+            step_before = run.global_step
+            it = iterate(run)
             done_here += 1
-            global_step += steps * E
-
-            for ep in times.episodes:
-                windows[ep.task].append(ep.ret)
-                length_windows[ep.task].append(ep.length)
-                distance_windows[ep.task].append(ep.distance)
-            elapsed = time.perf_counter() - t_iter
-            row = {"global_step": global_step, "iteration": iteration}
-            for name, w, lw, dw in zip(names, windows, length_windows, distance_windows):
-                row[f"return/{name}"] = float(np.mean(w)) if w else None
-                row[f"length/{name}"] = float(np.mean(lw)) if lw else None
-                row[f"distance/{name}"] = float(np.mean(dw)) if dw else None
-            row["episodes"] = len(times.episodes)
-            for k in ("policy_loss", "value_loss", "entropy", "approx_kl", "clipfrac", "explained_variance", "grad_norm"):
-                row[k] = _finite_or_none(stats[k])
-            row["lr"] = lr
-            row["epochs"] = stats["epochs"]
-            row["sps"] = steps * E / elapsed
-            row["time/env_s"] = times.env_s
-            row["time/policy_s"] = times.policy_s
-            row["time/update_s"] = update_s
-            row["time/total_s"] = seconds_before + (time.perf_counter() - start_time)  # over all sessions of the run
-            metrics.append(row)
+            row = metrics_row(run, it, time.perf_counter() - t_iter, run.global_step - step_before)
+            if metrics is not None:
+                metrics.append(row)
             if wb is not None:
-                wb.log({k: v for k, v in row.items() if v is not None}, step=global_step)
-
-            if iteration % cfg.train.checkpoint_every == 0 or global_step >= total_steps:
-                checkpoint()
-            bar.update(steps * E)
-            recent = {short[name]: f"{row[f'return/{name}']:.0f}" for name in names if row[f"return/{name}"] is not None}
-            bar.set_postfix(sps=f"{(global_step - start_step) / (time.perf_counter() - start_time):.0f}", **recent)
+                wb.log({k: v for k, v in row.items() if v is not None}, step=run.global_step)
+            if run.iteration % cfg.train.checkpoint_every == 0 or run.global_step >= run.total_steps:
+                save_run(run)
+            bar.update(run.global_step - step_before)
+            bar.set_postfix_str(bar_text(row, run.names))  # metres per episode (mtnerve/progress.py says why)
     finally:
         bar.close()
-        stepper.close()
-        for task in tasks:
+        run.stepper.close()
+        for task in run.tasks:
             task.close()
         if wb is not None:
             wb.finish()
-    return TrainResult(run_dir, global_step, iteration, row, policy, obs_norm)
+    if metrics is not None and cfg.train.progress and done_here:
+        print(summary_from_metrics(metrics.path, run.names, EPISODE_WINDOW), file=sys.stderr)
+    return TrainResult(run_dir, run.global_step, run.iteration, row, run.policy, run.obs_norm)
 
 
 def resume_config(run_dir: str | Path, overrides: list[str] | None = None) -> Config:

@@ -1,8 +1,8 @@
 """The five planar Walker bodies: a registry from name to MJCF asset and task rules.
 
 Each entry pairs a file in ``morphologies/`` with the reward weight, reset noise and termination
-rule of that body (the fact sheet's values, with heights scaled to our own geometry), in the spirit
-of dm_control's ``suite/walker.py`` beside ``walker.xml``.
+rule of that body (the original NerveNet tasks' values, with heights scaled to our own geometry), in
+the spirit of dm_control's ``suite/walker.py`` beside ``walker.xml``.
 """
 
 from __future__ import annotations
@@ -15,7 +15,17 @@ from pathlib import Path
 import mujoco
 import numpy as np
 
-MORPHOLOGY_DIR = Path(__file__).resolve().parent.parent / "morphologies"
+
+def _morphology_dir() -> Path:
+    """Where the walkers' MJCF files are. An installed wheel holds them as package data in
+    ``mtnerve/morphologies/`` (setup.py maps the top-level ``morphologies/`` there); a source
+    checkout, an editable install included, keeps them at the top level beside ``mtnerve/``."""
+    package = Path(__file__).resolve().parent
+    installed = package / "morphologies"
+    return installed if installed.is_dir() else package.parent / "morphologies"
+
+
+MORPHOLOGY_DIR = _morphology_dir()
 
 
 @dataclass(frozen=True)
@@ -28,12 +38,19 @@ class TerminationRule:
             on the hinge is its zero) must stay below this.
         min_site_z: each named site's world height must stay above its bound.
         max_abs_state: every entry of ``concat(qpos, qvel)[2:]`` must stay below this (Hopper's rule).
+        body_z_range: each named body's world height must stay strictly inside its ``(low, high)``
+            (every torso of a Centipede, :mod:`mtnerve.bodies`).
+        max_side_gap: neighbours in ``side_gap_bodies`` must stay less than this far apart in world y
+            (a Centipede's chain must not fold sideways).
     """
 
     torso_z_range: tuple[float, float] | None = None
     max_abs_pitch: float | None = None
     min_site_z: dict[str, float] = field(default_factory=dict)
     max_abs_state: float | None = None
+    body_z_range: dict[str, tuple[float, float]] = field(default_factory=dict)
+    max_side_gap: float | None = None
+    side_gap_bodies: tuple[str, ...] = ()
 
 
 @dataclass(frozen=True)
@@ -46,6 +63,14 @@ class WalkerSpec:
     reset_noise: float = 0.005
     reset_noise_kind: str = "uniform"
     termination: TerminationRule = field(default_factory=TerminationRule)
+    # The generated bodies of mtnerve.bodies set these; the five walkers keep the defaults.
+    frame_skip: int = 4
+    alive_bonus: float = 1.0
+    contact_cost: float = 0.0  # weight of sum(clip(cfrc_ext, -1, 1)^2)
+    forward_body: str | None = None  # the body whose world x is rewarded (None: the root's x slide)
+    # (joint, qpos offset within it, half-width): entries redrawn from U(qpos0 ± half-width) after the
+    # body-wide noise, as the original Centipede narrows its chain's pitch so a long body starts upright.
+    reset_qpos_noise: tuple[tuple[str, int, float], ...] = ()
 
     @property
     def xml_path(self) -> Path:
@@ -69,6 +94,11 @@ def unhealthy_rows(
     max_pitch = rule.max_abs_pitch if (rule.max_abs_pitch is not None and pitch_qpos is not None) else None
     pitch0 = float(model.qpos0[pitch_qpos]) if max_pitch is not None else 0.0
     max_state = rule.max_abs_state
+    bodies = np.array([model.body(name).id for name in rule.body_z_range], dtype=np.int64)
+    body_low = np.array([lo for lo, _ in rule.body_z_range.values()], dtype=np.float64)
+    body_high = np.array([hi for _, hi in rule.body_z_range.values()], dtype=np.float64)
+    chain = np.array([model.body(name).id for name in rule.side_gap_bodies], dtype=np.int64)
+    max_gap = rule.max_side_gap if len(chain) > 1 else None
 
     def unhealthy(qpos: np.ndarray, qvel: np.ndarray, xpos: np.ndarray, site_xpos: np.ndarray) -> np.ndarray:
         bad = ~(np.isfinite(qpos).all(axis=1) & np.isfinite(qvel).all(axis=1))
@@ -81,6 +111,11 @@ def unhealthy_rows(
             bad |= np.abs(qpos[:, pitch_qpos] - pitch0) >= max_pitch
         if len(sites):
             bad |= (site_xpos[:, sites, 2] <= site_low).any(axis=1)
+        if len(bodies):
+            bz = xpos[:, bodies, 2]
+            bad |= ~((body_low < bz) & (bz < body_high)).all(axis=1)
+        if max_gap is not None:
+            bad |= (np.abs(np.diff(xpos[:, chain, 1], axis=1)) >= max_gap).any(axis=1)
         return bad
 
     return unhealthy
@@ -99,6 +134,9 @@ def unhealthy_check(
     max_pitch = rule.max_abs_pitch if (rule.max_abs_pitch is not None and pitch_qpos is not None) else None
     pitch0 = float(model.qpos0[pitch_qpos]) if max_pitch is not None else 0.0
     max_state = rule.max_abs_state
+    body_bounds = [(model.body(name).id, lo, hi) for name, (lo, hi) in rule.body_z_range.items()]
+    chain = [model.body(name).id for name in rule.side_gap_bodies]
+    max_gap = rule.max_side_gap if len(chain) > 1 else None
     isfinite = math.isfinite
 
     def unhealthy(data: mujoco.MjData) -> bool:
@@ -113,7 +151,14 @@ def unhealthy_check(
             return True
         if site_pairs:
             z = data.site_xpos[:, 2].tolist()
-            return any(z[i] <= low for i, low in site_pairs)
+            if any(z[i] <= low for i, low in site_pairs):
+                return True
+        if body_bounds or max_gap is not None:
+            xpos = data.xpos.tolist()
+            if not all(lo < xpos[b][2] < hi for b, lo, hi in body_bounds):
+                return True
+            if max_gap is not None and any(abs(xpos[a][1] - xpos[b][1]) >= max_gap for a, b in zip(chain, chain[1:])):
+                return True
         return False
 
     return unhealthy
@@ -132,8 +177,8 @@ def is_unhealthy(
     return unhealthy_check(rule, model, root_body, pitch_qpos)(data)
 
 
-# Values below are tuned to the geometry of our own files in morphologies/ (see the fact sheet for
-# the originals): a body standing after reset never trips them, a fallen one always does.
+# Values below are tuned to the geometry of our own files in morphologies/ (the original tasks'
+# heights do not fit them): a body standing after reset never trips them, a fallen one always does.
 WALKER_SPECS: dict[str, WalkerSpec] = {
     "HalfHumanoid": WalkerSpec(
         name="HalfHumanoid",

@@ -15,7 +15,9 @@ from mtnerve.envs.batched import Batch
 from mtnerve.models.config import MLP_KINDS
 
 # mujoco.batch came with MuJoCo 4; on MuJoCo 3 the rollout steps its envs one by one (same numbers).
-needs_batch = pytest.mark.skipif(Batch is None, reason=f"mujoco {mujoco.__version__} has no mujoco.batch (MuJoCo 4 has)")
+needs_batch = pytest.mark.skipif(
+    Batch is None, reason=f"mujoco {mujoco.__version__} has no mujoco.batch (MuJoCo 4 has)"
+)
 
 
 def small_model(kind: str) -> dict:
@@ -39,8 +41,9 @@ def tiny_config(*overrides: str, kind: str = "nervenet", total_steps: int = 512)
     return config_from_dict(base, list(overrides))
 
 
-def one_env_config(kind: str = "nervenet", walkers: tuple[str, ...] = ("Hopper", "Wolf"), total_steps: int = 64,
-                   seed: int = 1) -> Config:
+def one_env_config(
+    kind: str = "nervenet", walkers: tuple[str, ...] = ("Hopper", "Wolf"), total_steps: int = 64, seed: int = 1
+) -> Config:
     """One env per walker, 32-step iterations with one epoch: checkpoints for loading and evaluation tests."""
     return config_from_dict({
         "model": small_model(kind),

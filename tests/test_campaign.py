@@ -55,7 +55,10 @@ def test_campaign_file_errors_name_the_entry(tmp_path):
         ("runs: []\nresults_dir: r\n", "non-empty list runs"),
         ("results_dir: r\nruns: [{name: a, config: configs/default.yaml, sed: 1}]\n", "unknown keys ['sed']"),
         ("results_dir: r\nruns: [{name: a, config: nope.yaml}]\n", "config nope.yaml does not exist"),
-        ("results_dir: r\nruns: [{name: a, config: configs/default.yaml}, {name: a, config: configs/default.yaml}]\n", "repeated"),
+        (
+            "results_dir: r\nruns: [{name: a, config: configs/default.yaml}, {name: a, config: configs/default.yaml}]\n",
+            "repeated",
+        ),
         ("results_dir: r\ncommit: 0000000\nruns: [{name: a, config: configs/default.yaml}]\n", "is not a commit"),
     ]:
         bad.write_text(text)
@@ -64,8 +67,11 @@ def test_campaign_file_errors_name_the_entry(tmp_path):
 
 
 def test_runs_finish_from_the_commits_code_and_a_second_call_trains_nothing(tmp_path):
-    runs = [{"name": "a", "seed": 0}, {"name": "b", "seed": 1, "overrides": ["ppo.lr=1e-3"]},
-            {"name": "c", "init_from": str(tmp_path / "results" / "a")}]  # waits for a to finish, then starts from it
+    runs = [
+        {"name": "a", "seed": 0},
+        {"name": "b", "seed": 1, "overrides": ["ppo.lr=1e-3"]},
+        {"name": "c", "init_from": str(tmp_path / "results" / "a")},
+    ]  # waits for a to finish, then starts from it
     path = write_campaign(tmp_path, runs, commit="HEAD")
     out = run_tool("run", str(path), "--jobs", "2")
     assert out.returncode == 0, out.stdout + out.stderr
@@ -74,7 +80,10 @@ def test_runs_finish_from_the_commits_code_and_a_second_call_trains_nothing(tmp_
         run_dir = tmp_path / "results" / name
         info = json.loads((run_dir / "campaign.json").read_text())
         assert info["commit"] == head and info["seed"] == seed
-        assert f"mtnerve code: {campaign.CODE_CACHE / head / 'mtnerve' / '__init__.py'}" in (run_dir / "train.log").read_text()
+        assert (
+            f"mtnerve code: {campaign.CODE_CACHE / head / 'mtnerve' / '__init__.py'}"
+            in (run_dir / "train.log").read_text()
+        )
         finished = json.loads((run_dir / "finished.json").read_text())
         assert finished["global_step"] == 320 == rows(run_dir)[-1]["global_step"]
         assert [p.name for p in (run_dir / "checkpoints").glob("ckpt_*.pt")] == ["ckpt_0000005.pt"]  # newest only
@@ -139,7 +148,10 @@ def test_table2_ratio_is_multi_over_single_as_multitask_ratio_computes_it(tmp_pa
                 row[f"distance/{w}"] = it / 10
             lines.append(json.dumps(row))
         (d / "metrics.jsonl").write_text("\n".join(lines) + "\n")
-    text, mean = table2.tables(table2.read_runs(path), last=40)
+    runs = table2.read_runs(path)
+    for r in runs:
+        r.done = 1.0  # as if each had reached its total (ratios wait for finished single-task runs)
+    text, mean = table2.tables(runs, last=40)
     _, multi = final_returns(tmp_path / "r" / "mt", 40)
     expect = []
     for w in walkers:

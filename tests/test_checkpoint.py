@@ -1,6 +1,5 @@
 """Checkpoints: round trip, refusal of code-carrying pickles, and clear errors on mismatch."""
 
-
 import pytest
 import torch
 from helpers import RunsCode
@@ -16,8 +15,8 @@ from mtnerve.checkpoint import (
     load_policy_state,
     restore_policy,
 )
+from mtnerve.envs.group import task_morphologies
 from mtnerve.models import build_model
-from mtnerve.ppo.rollout import task_morphologies
 from mtnerve.train import train
 
 

@@ -132,7 +132,9 @@ def test_options_the_model_does_not_read_warn_and_shipped_configs_do_not():
 
     with pytest.warns(UserWarning, match=r"model.body_nodes, model.hidden have no effect with model.kind='mlp'"):
         config_from_dict({"model": {"kind": "mlp", "hidden": 32, "body_nodes": True}})
-    with pytest.warns(UserWarning, match=r"model.value_readout has no effect with model.kind='nervenet', model.value='mlp'"):
+    with pytest.warns(
+        UserWarning, match=r"model.value_readout has no effect with model.kind='nervenet', model.value='mlp'"
+    ):
         config_from_dict({"model": {"value_readout": "pool"}})
     with pytest.warns(UserWarning, match=r"model.propagation_steps has no effect with model.kind='treenet'"):
         config_from_dict({"model": {"kind": "treenet", "propagation_steps": 3}})
@@ -141,3 +143,74 @@ def test_options_the_model_does_not_read_warn_and_shipped_configs_do_not():
         config_from_dict({"model": {"value": "gnn", "value_readout": "pool", "hidden": 32}})
         for path in sorted(Path(__file__).resolve().parent.parent.glob("configs/*.yaml")):
             load_config(path)
+
+
+@pytest.mark.parametrize(
+    "data, overrides, match",
+    [
+        (
+            {"ppo": {"target_kl": 0.01}},
+            [],
+            r"ppo.target_kl has no effect with ppo.lr_schedule='linear' and ppo.kl_early_stop=false",
+        ),
+        (
+            {},
+            ["ppo.lr_schedule=constant", "ppo.lr_max=0.1"],
+            r"ppo.lr_max has no effect with ppo.lr_schedule='constant'",
+        ),
+        ({"ppo": {"norm_obs": False, "obs_clip": 5.0}}, [], r"ppo.obs_clip has no effect with ppo.norm_obs=false"),
+        (
+            {"ppo": {"norm_reward": False, "reward_clip": 5.0}},
+            [],
+            r"ppo.reward_clip has no effect with ppo.norm_reward=false",
+        ),
+        (
+            {"env": {"walkers": ["Hopper"]}, "ppo": {"task_weighting": "sample"}},
+            [],
+            r"ppo.task_weighting has no effect with one body",
+        ),
+        (
+            {"model": {"kind": "mlp"}},
+            ["train.precision=bfloat16"],
+            r"train.precision has no effect with model.kind='mlp'",
+        ),
+        (
+            {"model": {"aggregation": "max"}},
+            ["train.precision=bfloat16"],
+            r"train.precision has no effect with model.kind='nervenet' and this propagation variant",
+        ),
+    ],
+)
+def test_ppo_and_train_options_the_settings_do_not_read_warn(data, overrides, match):
+    """A PPO or train option that the chosen settings never read is accepted, like a model option, with a
+    warning that the run trains the same without it; the warning fires when the option is written in the
+    config, even at its default value (every multi-task config once set target_kl: 0.01 under a linear lr)."""
+    with pytest.warns(UserWarning, match=match):
+        config_from_dict(data, overrides)
+
+
+def test_ppo_options_that_the_settings_read_do_not_warn():
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        config_from_dict({"ppo": {"target_kl": 0.02, "lr_schedule": "kl_adaptive", "lr_min": 1e-6, "lr_max": 0.1}})
+        config_from_dict({"ppo": {"target_kl": 0.02, "kl_early_stop": True}})
+        config_from_dict({"ppo": {"task_weighting": "sample"}})  # five bodies: the weighting matters
+        config_from_dict({}, ["train.precision=bfloat16"])  # the default NerveNet: its propagation runs in bf16
+
+
+def test_a_resolved_config_warns_only_for_values_away_from_their_defaults(tmp_path):
+    """A run's config.yaml lists every key; reading it back (resume, eval) must not warn about the keys that
+    nobody wrote, such as target_kl at its default under a linear lr, but still warns about a changed one."""
+    import warnings
+
+    save_config(config_from_dict({}), tmp_path / "plain.yaml")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        load_config(tmp_path / "plain.yaml")
+    with pytest.warns(UserWarning, match="ppo.target_kl has no effect"):
+        changed = config_from_dict({"ppo": {"target_kl": 0.05}})
+    save_config(changed, tmp_path / "changed.yaml")
+    with pytest.warns(UserWarning, match="ppo.target_kl has no effect"):
+        load_config(tmp_path / "changed.yaml")

@@ -189,7 +189,9 @@ def test_a_body_reads_the_same_however_its_file_writes_it(tmp_path, variant):
 
     if Batch is not None:
         single = gym.make("mtnerve/Walker-v0", xml_file=str(other), reset_noise=0.0, disable_env_checker=True)
-        batch = WalkerBatch([gym.make("mtnerve/Walker-v0", xml_file=str(other), reset_noise=0.0, disable_env_checker=True)])
+        batch = WalkerBatch(
+            [gym.make("mtnerve/Walker-v0", xml_file=str(other), reset_noise=0.0, disable_env_checker=True)]
+        )
         assert np.array_equal(batch.reset(seeds=[0])[0], single.reset(seed=0)[0])
         for _ in range(10):
             action = rng.uniform(-1, 1, 3)
@@ -249,7 +251,6 @@ def test_a_saved_state_of_another_body_is_refused():
         wolf.set_state(hopper.get_state())
 
 
-
 def test_a_pitch_rule_counts_from_the_files_pose(tmp_path):
     """A root hinge with ``ref="10"`` (degrees) starts at qpos 0.17 rad: a pitch bound of 0.05 rad must
     end its episodes where the plain file's end, in the env and in a WalkerBatch, not at the first step."""
@@ -258,7 +259,9 @@ def test_a_pitch_rule_counts_from_the_files_pose(tmp_path):
     rule = {"max_abs_pitch": 0.05}
     plain = _hopper_file(tmp_path, "plain", [])
     refs = _hopper_file(tmp_path, "refs", HOPPER_VARIANTS["refs"])
-    make = lambda f: gym.make("mtnerve/Walker-v0", xml_file=str(f), reset_noise=0.0, termination=rule, disable_env_checker=True)  # noqa: E731
+    make = lambda f: gym.make(
+        "mtnerve/Walker-v0", xml_file=str(f), reset_noise=0.0, termination=rule, disable_env_checker=True
+    )  # noqa: E731
     envs = [make(plain), make(refs)]
     for e in envs:
         e.reset(seed=0)
@@ -277,9 +280,10 @@ def test_a_pitch_rule_counts_from_the_files_pose(tmp_path):
         terminated = [batch.step(rng.uniform(-1, 1, (1, 3)))[2][0] for _ in range(ends[0] + 1)]
         assert terminated == [False] * ends[0] + [True]
 
+
 # ---------------------------------------------------------------------- many envs of one body as one MuJoCo Batch
 def _task_envs(walker, batched, threads=1, n=3, limit=23, **kwargs):
-    from mtnerve.ppo.rollout import TaskEnvs
+    from mtnerve.envs.group import TaskEnvs
 
     make = lambda: gym.make(mtnerve.env_id(walker), max_episode_steps=limit, disable_env_checker=True, **kwargs)
     return TaskEnvs([make] * n, threads=threads, batched=batched)
@@ -369,7 +373,7 @@ def test_a_batch_runs_each_env_on_its_own_model():
 @needs_batch
 def test_envs_that_cannot_batch_are_stepped_one_by_one_or_refused():
     from mtnerve.envs.batched import WalkerBatch
-    from mtnerve.ppo.rollout import TaskEnvs
+    from mtnerve.envs.group import TaskEnvs
 
     wrapped = lambda: gym.wrappers.ClipReward(gym.make(mtnerve.env_id("Hopper"), disable_env_checker=True), -1, 1)
     assert TaskEnvs([wrapped] * 2).batch is None  # automatic: falls back

@@ -68,7 +68,10 @@ def test_eval_reproduces_the_return_of_the_same_episodes_run_by_hand(nervenet_ru
 
 
 def test_eval_prints_mean_and_std_of_return_length_and_distance(nervenet_run, capsys):
-    assert run_eval(eval_args("--checkpoint", str(nervenet_run), "--env", "mtnerve/Walker-Hopper-v0", "--episodes", "2")) == 0
+    assert (
+        run_eval(eval_args("--checkpoint", str(nervenet_run), "--env", "mtnerve/Walker-Hopper-v0", "--episodes", "2"))
+        == 0
+    )
     out = capsys.readouterr().out
     for word in ("return:", "length:", "distance:", "±", "deterministic", "model nervenet"):
         assert word in out
@@ -106,7 +109,9 @@ def test_eval_of_an_mjcf_file_says_its_env_is_the_generic_one(nervenet_run, caps
     out = capsys.readouterr().out
     assert "note: the generic env of an MJCF file (control step 0.04 s" in out  # timestep 0.01, frame skip 4
     assert "2 episodes, seeds 0..1," in out
-    assert run_eval(eval_args(*args[:2], "--episodes", "1", "--max-steps", "5", "--env", "mtnerve/Walker-Hopper-v0")) == 0
+    assert (
+        run_eval(eval_args(*args[:2], "--episodes", "1", "--max-steps", "5", "--env", "mtnerve/Walker-Hopper-v0")) == 0
+    )
     assert "1 episode, seed 0," in capsys.readouterr().out
     assert run_eval(eval_args(*args, "--env", "mtnerve/Walker-Hopper-v0")) == 0
     assert "generic env" not in capsys.readouterr().out
@@ -186,8 +191,22 @@ def test_cli_eval_subcommand_runs_and_fails_cleanly(nervenet_run, tmp_path):
                          "mtnerve/Walker-Hopper-v0", "--episodes", "1"], cwd=REPO, capture_output=True, text=True,
                         timeout=120)  # fmt: skip
     assert ok.returncode == 0 and "return:" in ok.stdout, ok.stderr
-    bad = subprocess.run([sys.executable, "-m", "mtnerve.cli", "eval", "--checkpoint", str(tmp_path / "x.pt"),
-                          "--env", "mtnerve/Walker-Hopper-v0"], cwd=REPO, capture_output=True, text=True, timeout=120)
+    bad = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "mtnerve.cli",
+            "eval",
+            "--checkpoint",
+            str(tmp_path / "x.pt"),
+            "--env",
+            "mtnerve/Walker-Hopper-v0",
+        ],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert bad.returncode == 2 and "no such checkpoint" in bad.stderr and "Traceback" not in bad.stderr
 
 

@@ -56,5 +56,14 @@ def test_gae_columns_are_independent_environments():
     fv, lv = torch.rand(8, 4), torch.rand(4)
     adv, _ = compute_gae(r, v, term, trunc, fv, lv, g, lam)
     for e in range(4):
-        one, _ = compute_gae(r[:, e:e+1], v[:, e:e+1], term[:, e:e+1], trunc[:, e:e+1], fv[:, e:e+1], lv[e:e+1], g, lam)
+        one, _ = compute_gae(
+            r[:, e : e + 1],
+            v[:, e : e + 1],
+            term[:, e : e + 1],
+            trunc[:, e : e + 1],
+            fv[:, e : e + 1],
+            lv[e : e + 1],
+            g,
+            lam,
+        )
         torch.testing.assert_close(adv[:, e], one[:, 0])

@@ -127,9 +127,7 @@ def test_every_parameter_gets_a_gradient_and_state_dict_round_trip_restores_outp
     loss.backward()
     missing = [n for n, p in model.named_parameters() if p.grad is None]
     assert not missing, f"parameters without gradient: {missing}"
-    assert model.state_dict().keys() == dict(model.named_parameters()).keys() | {
-        k for k, _ in model.named_buffers()
-    }
+    assert model.state_dict().keys() == dict(model.named_parameters()).keys() | {k for k, _ in model.named_buffers()}
     assert not _hidden_tensors(model), f"weights outside parameters(): {_hidden_tensors(model)}"
     fresh, _ = make(name, train_bodies, seed=123)
     fresh.load_state_dict(model.state_dict())
@@ -146,7 +144,9 @@ def _hidden_tensors(model: torch.nn.Module) -> list[str]:
         for attr, value in vars(mod).items():
             if attr.startswith("_"):
                 continue
-            items = value.values() if isinstance(value, dict) else value if isinstance(value, (list, tuple)) else [value]
+            items = (
+                value.values() if isinstance(value, dict) else value if isinstance(value, (list, tuple)) else [value]
+            )
             if any(isinstance(v, torch.Tensor) and v.requires_grad for v in items):
                 found.append(f"{mod_name}.{attr}")
     return found
@@ -360,22 +360,22 @@ def test_bfloat16_precision_rounds_only_the_propagation_and_is_restored(name, tr
 def test_bfloat16_propagation_on_the_pytorch_ops_path_matches_the_fused_step(train_bodies):
     """The default network's PyTorch-ops path (autocast) under bf16: float32 outputs and gradients,
     within bf16 rounding of the exact ones and of the fused step's bf16 ones."""
-    from mtnerve.models import kernels
+    from mtnerve import fast
     from mtnerve.precision import matmul_precision
 
     model, bodies = make("nervenet", train_bodies)
     obs = random_obs(bodies, [4, 4, 4])
 
-    before = kernels.kernels_mode()
+    before = fast.mode()
 
     def run(path: str) -> list[Tensor]:
-        kernels.set_kernels(path)
+        fast.set_mode(path)
         try:
             model.zero_grad()
             out = model(obs, [0, 1, 2])
             sum(m.square().sum() + v.sum() for m, v in zip(out.mean, out.value)).backward()
         finally:
-            kernels.set_kernels(before)
+            fast.set_mode(before)
         return [*out.mean, *[p.grad.clone() for p in model.parameters() if p.grad is not None]]
 
     exact = run("torch")

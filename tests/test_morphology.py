@@ -166,7 +166,9 @@ def test_malformed_xml_is_a_clear_error(tmp_path):
 
 
 def test_body_without_actuators_is_refused(tmp_path):
-    p = _write(tmp_path, '<body pos="0 0 -0.3"><joint name="knee" axis="0 1 0"/><geom type="sphere" size="0.1"/></body>')
+    p = _write(
+        tmp_path, '<body pos="0 0 -0.3"><joint name="knee" axis="0 1 0"/><geom type="sphere" size="0.1"/></body>'
+    )
     with pytest.raises(MorphologyError, match="body.xml.*no actuators"):
         Morphology.from_xml(p)
 
@@ -195,7 +197,10 @@ def test_ball_joint_is_refused(tmp_path):
 
 
 def test_passive_joint_below_the_root_is_refused():
-    with pytest.raises(MorphologyError, match="inverted_pendulum.xml.*'hinge' of body 'pole' has no actuator; below the root body 'cart'"):
+    with pytest.raises(
+        MorphologyError,
+        match="inverted_pendulum.xml.*'hinge' of body 'pole' has no actuator; below the root body 'cart'",
+    ):
         Morphology.from_xml(GYM_ASSETS / "inverted_pendulum.xml")
 
 

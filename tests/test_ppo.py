@@ -8,16 +8,14 @@ import pytest
 import torch
 from helpers import tiny_config
 
+from mtnerve.envs.group import task_morphologies
 from mtnerve.models import build_model
 from mtnerve.models.base import gaussian_log_prob
 from mtnerve.morphology import Morphology
 from mtnerve.ppo import NonFiniteError, ObsNormalizer, PPOUpdater, RewardScaler, TaskBatch, ppo_loss
 from mtnerve.ppo.ppo import Minibatch, make_adam
-from mtnerve.ppo.rollout import task_morphologies
 
 GYM_ASSETS = Path(gymnasium.__file__).parent / "envs/mujoco/assets"
-
-
 
 
 @pytest.fixture
@@ -75,7 +73,9 @@ def test_task_weighting_averages_each_bodys_mean_loss(bodies):
 
 @pytest.mark.skipif(shutil.which("g++") is None, reason="no C++ compiler to build the kernels")
 @pytest.mark.parametrize("kind", ["nervenet", "mlp"])
-@pytest.mark.parametrize("options", [(), ("ppo.clip_value_loss=true",), ("ppo.task_weighting=sample", "ppo.norm_adv=false")])
+@pytest.mark.parametrize(
+    "options", [(), ("ppo.clip_value_loss=true",), ("ppo.task_weighting=sample", "ppo.norm_adv=false")]
+)
 def test_the_fused_loss_equals_the_pytorch_loss_and_its_gradients(kind, options, bodies):
     """The C++ loss (one autograd node) against the same loss in PyTorch ops: value, parts and every
     parameter's gradient, on unequal group sizes and a moved policy, so that ratios leave the clip
@@ -113,11 +113,11 @@ def test_the_fused_clip_and_adam_step_equals_pytorchs(max_norm, bodies, monkeypa
     logged gradient norm (to float32 rounding), and the C++ path ran after the first step."""
     import copy
 
-    from mtnerve.models import kernels
+    from mtnerve import fast
 
     calls = []
-    real = kernels.clip_adam_step
-    monkeypatch.setattr(kernels, "clip_adam_step", lambda *a: calls.append(real(*a)) or calls[-1])
+    real = fast.ppo.clip_adam_supports
+    monkeypatch.setattr(fast.ppo, "clip_adam_supports", lambda *a: calls.append(real(*a)) or calls[-1])
     torch.manual_seed(0)
     cfg = tiny_config("ppo.epochs=2", f"ppo.max_grad_norm={max_norm}")
     policy = build_model(cfg.model, bodies)
@@ -131,7 +131,7 @@ def test_the_fused_clip_and_adam_step_equals_pytorchs(max_norm, bodies, monkeypa
         stats = updater.update(batches)
         runs.append((net, updater, stats))
     (net_f, upd_f, stats_f), (net_t, upd_t, stats_t) = runs
-    assert calls[0] is None and len(calls) > 2 and all(c is not None for c in calls[1:])
+    assert calls[0] is False and len(calls) > 2 and all(calls[1:])  # the first step creates Adam's state
     assert stats_f["grad_norm"] == pytest.approx(stats_t["grad_norm"], rel=1e-5)
     if max_norm < 1:
         assert stats_t["grad_norm"] > max_norm
@@ -193,7 +193,8 @@ def test_reward_scaling_is_per_task():
 def test_rollout_bootstraps_time_limit_truncations_with_the_final_observation(bodies):
     import gymnasium as gym
 
-    from mtnerve.ppo import RolloutBuffer, TaskEnvs, collect_rollout
+    from mtnerve.envs.group import TaskEnvs
+    from mtnerve.ppo import RolloutBuffer, collect_rollout
 
     cfg = tiny_config("env.walkers=[Wolf]")  # Wolf does not fall within 5 steps
     policy = build_model(cfg.model, bodies[1:])
@@ -218,7 +219,8 @@ def test_threaded_env_stepping_gives_the_same_rollout(bodies):
     import gymnasium as gym
 
     from mtnerve.envs.batched import Batch
-    from mtnerve.ppo import EnvStepper, RolloutBuffer, TaskEnvs, collect_rollout
+    from mtnerve.envs.group import EnvStepper, TaskEnvs
+    from mtnerve.ppo import RolloutBuffer, collect_rollout
 
     cfg = tiny_config()
     policy = build_model(cfg.model, bodies)
@@ -226,7 +228,9 @@ def test_threaded_env_stepping_gives_the_same_rollout(bodies):
     def rollout(threads, batched):
         tasks = []
         for i, m in enumerate(bodies):  # short time limits: every env ends an episode and resets
-            make = lambda name=m.name: gym.make(f"mtnerve/Walker-{name}-v0", max_episode_steps=7, disable_env_checker=True)
+            make = lambda name=m.name: gym.make(
+                f"mtnerve/Walker-{name}-v0", max_episode_steps=7, disable_env_checker=True
+            )
             tasks.append(TaskEnvs([make] * 3, threads=threads, batched=batched))
             tasks[-1].reset(seed=10 * i)
         buffer = RolloutBuffer(16, 3, [m.obs_dim for m in bodies], [m.act_dim for m in bodies])

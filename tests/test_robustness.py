@@ -45,14 +45,20 @@ def test_sweep_writes_tables_and_ratio_at_factor_one_is_one(ckpt, tmp_path):
     ones = [r for r in rows if float(r["factor"]) == 1.0]
     assert {r["kind"] for r in ones} == {"mass", "strength"}
     assert all(float(r["ratio"]) == 1.0 for r in ones)
-    assert {float(r["factor"]) for r in rows if r["kind"] == "mass"} == set(factors_for("Hopper", "mass", (0.5, 1.0, 1.5)))
+    assert {float(r["factor"]) for r in rows if r["kind"] == "mass"} == set(
+        factors_for("Hopper", "mass", (0.5, 1.0, 1.5))
+    )
     summary = (tmp_path / "summary.md").read_text()
     assert "## mass" in summary and "## strength" in summary and "nervenet (" in summary and "Hopper" in summary
     assert "Episodes cut at 15 steps" in summary  # SMALL's max_steps: the summary says its ratios are a quick look
     assert (tmp_path / "robustness.png").stat().st_size > 1000
     # one cell per distinct (mass, strength) env: the unperturbed body is evaluated once
-    assert len(res.computed) == len(factors_for("Hopper", "mass", (0.5, 1.0, 1.5))) + len(
-        factors_for("Hopper", "strength", (0.5, 1.0, 1.5))) - 1
+    assert (
+        len(res.computed)
+        == len(factors_for("Hopper", "mass", (0.5, 1.0, 1.5)))
+        + len(factors_for("Hopper", "strength", (0.5, 1.0, 1.5)))
+        - 1
+    )
 
 
 def test_rerun_of_an_interrupted_sweep_computes_only_the_missing_cells(ckpt, tmp_path):
@@ -68,7 +74,8 @@ def test_rerun_of_an_interrupted_sweep_computes_only_the_missing_cells(ckpt, tmp
     cells.write_text("\n".join(lines[:1] + lines[2:-1]) + "\n" + lines[-1][:25])
     again = run_sweep([ckpt], tmp_path, walkers=["Hopper", "Wolf"], workers=1, **SMALL)
     assert sorted((c.walker, c.mass, c.strength) for c in again.computed) == sorted(
-        (d["walker"], d["mass"], d["strength"]) for d in dropped)
+        (d["walker"], d["mass"], d["strength"]) for d in dropped
+    )
     # two workers and one give the same numbers (fixed seeds, deterministic actions)
     by_cell = {(r["walker"], r["kind"], r["factor"]): r["mean"] for r in full.rows}
     assert by_cell == pytest.approx({(r["walker"], r["kind"], r["factor"]): r["mean"] for r in again.rows})

@@ -57,7 +57,10 @@ def test_plot_runs_gives_every_run_one_colour_and_a_legend_entry(run, tmp_path):
     hopper, wolf_panel = (ax for ax in fig.axes if ax.lines)
     assert (hopper.get_title(), wolf_panel.get_title()) == ("Hopper", "Wolf")
     assert hopper.lines[0].get_color() != wolf_panel.lines[0].get_color()
-    assert [h.get_color() for h in fig.legends[0].legend_handles] == [hopper.lines[0].get_color(), wolf_panel.lines[0].get_color()]
+    assert [h.get_color() for h in fig.legends[0].legend_handles] == [
+        hopper.lines[0].get_color(),
+        wolf_panel.lines[0].get_color(),
+    ]
     plt.close(fig)
 
 

@@ -18,12 +18,11 @@ from mtnerve.checkpoint import CheckpointError, latest_checkpoint, list_checkpoi
 from mtnerve.config import load_config, save_config
 from mtnerve.ppo.ppo import NonFiniteError, PPOUpdater
 from mtnerve.precision import bf16_units
-from mtnerve.train import TrainingError, bar_names, resume_config, train
+from mtnerve.progress import bar_names
+from mtnerve.train import TrainingError, resume_config, train
 
 REPO = Path(__file__).resolve().parent.parent
 BATCH = 128  # env steps per iteration of tiny_config
-
-
 
 
 def read_metrics(run_dir: Path) -> list[dict]:
@@ -102,7 +101,9 @@ def test_a_finished_run_extended_after_a_short_last_iteration_ends_at_the_new_to
     assert load_checkpoint(run)["global_step"] == 400
 
 
-@pytest.mark.parametrize("override", ["model.hidden=32", "env.envs_per_walker=3", "ppo.norm_obs=false", "ppo.norm_reward=false"])
+@pytest.mark.parametrize(
+    "override", ["model.hidden=32", "env.envs_per_walker=3", "ppo.norm_obs=false", "ppo.norm_reward=false"]
+)
 def test_a_refused_resume_leaves_the_run_as_it_was(tmp_path, override):
     """A resume whose overrides do not fit the checkpoint (another model, or another env count or
     normalisation than its saved normalisers, reward scaler and env states were made for) is refused
@@ -187,14 +188,15 @@ def test_cli_refuses_a_bad_config_naming_the_key(tmp_path, capsys):
     assert not (tmp_path / "run").exists()
 
 
+@pytest.mark.filterwarnings("error::UserWarning")
 def test_cli_trains_with_overrides(tmp_path):
     config = tmp_path / "tiny.yaml"
-    save_config(tiny_config(), config)
+    save_config(tiny_config(kind="mlp"), config)  # an MLP's options only: mlp_sharing reads the same ones
     rc = cli.main(["train", "--config", str(config), "--run-dir", str(tmp_path / "run"), "--total-steps", "256",
-                   "--seed", "5", "ppo.lr=1e-4", "model.kind=mlp"])  # fmt: skip
+                   "--seed", "5", "ppo.lr=1e-4", "model.kind=mlp_sharing"])  # fmt: skip
     assert rc == 0
     cfg = load_config(tmp_path / "run" / "config.yaml")
-    assert (cfg.train.total_steps, cfg.train.seed, cfg.ppo.lr, cfg.model.kind) == (256, 5, 1e-4, "mlp")
+    assert (cfg.train.total_steps, cfg.train.seed, cfg.ppo.lr, cfg.model.kind) == (256, 5, 1e-4, "mlp_sharing")
 
 
 def test_init_from_starts_a_run_on_other_bodies_from_a_checkpoints_shared_weights(tmp_path, capsys):
@@ -206,7 +208,9 @@ def test_init_from_starts_a_run_on_other_bodies_from_a_checkpoints_shared_weight
     config = tmp_path / "ostrich.yaml"
     save_config(tiny_config("env.walkers=[Ostrich]", "ppo.lr=1e-12", "ppo.lr_schedule=constant"), config)
     for run, extra in (("tuned", ["--init-from", str(tmp_path / "source")]), ("fresh", [])):
-        rc = cli.main(["train", "--config", str(config), "--run-dir", str(tmp_path / run), "--total-steps", "64", *extra])
+        rc = cli.main(
+            ["train", "--config", str(config), "--run-dir", str(tmp_path / run), "--total-steps", "64", *extra]
+        )
         assert rc == 0
     assert "initialised from" in capsys.readouterr().err
     tuned = load_checkpoint(tmp_path / "tuned")["policy"]
@@ -224,14 +228,15 @@ def test_init_from_together_with_resume_is_refused(tmp_path):
         train(tiny_config(), tmp_path / "run", resume=True, init_from=tmp_path / "run")
 
 
+@pytest.mark.filterwarnings("error::UserWarning")
 def test_cli_takes_overrides_before_and_after_options(tmp_path):
     config = tmp_path / "tiny.yaml"
-    save_config(tiny_config(), config)
+    save_config(tiny_config(kind="mlp"), config)
     rc = cli.main(["train", "--config", str(config), "ppo.lr=1e-4", "--run-dir", str(tmp_path / "run"),
-                   "--total-steps", "128", "model.kind=mlp"])  # fmt: skip
+                   "--total-steps", "128", "model.kind=mlp_sharing"])  # fmt: skip
     assert rc == 0
     cfg = load_config(tmp_path / "run" / "config.yaml")
-    assert (cfg.ppo.lr, cfg.model.kind, cfg.train.total_steps) == (1e-4, "mlp", 128)
+    assert (cfg.ppo.lr, cfg.model.kind, cfg.train.total_steps) == (1e-4, "mlp_sharing", 128)
     with pytest.raises(SystemExit):
         cli.main(["train", "--config", str(config), "--run-dir", str(tmp_path / "other"), "--bogus"])
 

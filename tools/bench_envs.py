@@ -11,7 +11,7 @@ and lies on the floor) is printed beside it; the two came out within the noise o
 Also times gymnasium's ``Walker2d-v5`` the same way (the env on SB3's side of ``bench_training.py``),
 so the per-step cost of the two sides' simulators can be compared, and the rollout's env stepping
 (8 envs of every walker per control step as in the multi-task configs), interleaved: each walker's
-envs as a plain list (:class:`mtnerve.ppo.rollout.EnvStepper` on 1 and 2 Python threads) and as one
+envs as a plain list (:class:`mtnerve.envs.group.EnvStepper` on 1 and 2 Python threads) and as one
 :class:`mtnerve.envs.batched.WalkerBatch` (on 1 and 2 MuJoCo threads).
 
 Last line: ``env_over_raw=<lowest ratio over the five walkers>``.
@@ -54,8 +54,13 @@ def reset_schedule(env: gym.Env, actions: np.ndarray) -> list[tuple[int, np.ndar
     return out
 
 
-def raw_rate(model: mujoco.MjModel, data: mujoco.MjData, actions: np.ndarray, frame_skip: int,
-             resets: list[tuple[int, np.ndarray, np.ndarray]] | None = None) -> float:
+def raw_rate(
+    model: mujoco.MjModel,
+    data: mujoco.MjData,
+    actions: np.ndarray,
+    frame_skip: int,
+    resets: list[tuple[int, np.ndarray, np.ndarray]] | None = None,
+) -> float:
     """``frame_skip`` raw ``mj_step`` calls per action. With ``resets`` (from :func:`reset_schedule`) the
     state is put back at the same steps to the same states, as raw MuJoCo calls (``mj_resetData``,
     ``qpos``/``qvel``, ``mj_forward``): the physics of the env's own trajectory, which it repeats
@@ -78,7 +83,7 @@ def stepper_rates(steps: int, rounds: int, envs_per_walker: int = 8) -> dict[str
     """Env steps/s of the rollout's env stepping over every walker's ``envs_per_walker`` envs
     (median of interleaved rounds): :class:`TaskEnvs` as a plain list of envs (EnvStepper on 1 and
     on 2 Python threads) and as one ``WalkerBatch`` per walker (on 1 and on 2 MuJoCo threads)."""
-    from mtnerve.ppo.rollout import EnvStepper, TaskEnvs
+    from mtnerve.envs.group import EnvStepper, TaskEnvs
 
     def make(batched: bool, threads: int) -> list[TaskEnvs]:
         tasks = [TaskEnvs([lambda w=w: gym.make(mtnerve.env_id(w), disable_env_checker=True)] * envs_per_walker,
@@ -95,7 +100,9 @@ def stepper_rates(steps: int, rounds: int, envs_per_walker: int = 8) -> dict[str
         "batch, 2 threads": EnvStepper(make(True, 2), 1),
     }
     tasks = next(iter(variants.values())).tasks
-    actions = [[rng.uniform(-1, 1, (t.n, t.morphology.act_dim)).astype(np.float32) for t in tasks] for _ in range(steps)]
+    actions = [
+        [rng.uniform(-1, 1, (t.n, t.morphology.act_dim)).astype(np.float32) for t in tasks] for _ in range(steps)
+    ]
     rates: dict[str, list[float]] = {k: [] for k in variants}
     for _ in range(rounds):
         for k, stepper in variants.items():
@@ -138,15 +145,19 @@ def main() -> None:
           f"{'raw, no resets':>16}{'env/that':>10}")  # fmt: skip
     for walker, e, r, ratio, r0, episodes in rows:
         print(f"{walker:<14}{e:>14.0f}{r:>14.0f}{ratio:>10.2f}{episodes:>10d}{r0:>16.0f}{e / r0:>10.2f}")
-    print("(raw = mj_step calls per second / frame skip 4: same model, same actions, one process, reset at the env's "
-          "steps to the env's states; 'no resets': the body falls once and lies there)")
+    print(
+        "(raw = mj_step calls per second / frame skip 4: same model, same actions, one process, reset at the env's "
+        "steps to the env's states; 'no resets': the body falls once and lies there)"
+    )
     ref = gym.make("Walker2d-v5")
     actions = np.random.default_rng(0).uniform(-1, 1, (args.steps, ref.action_space.shape[0])).astype(np.float32)
     env_rate(ref, actions[:200])  # warm-up
     ref_rate = statistics.median(env_rate(ref, actions) for _ in range(args.rounds))
     ref.close()
     per_step = "  ".join(f"{walker} {1e6 / e:.0f}" for walker, e, *_ in rows)
-    print(f"µs per control step: {per_step}  |  gymnasium Walker2d-v5 (SB3's side of bench_training) {1e6 / ref_rate:.0f}")
+    print(
+        f"µs per control step: {per_step}  |  gymnasium Walker2d-v5 (SB3's side of bench_training) {1e6 / ref_rate:.0f}"
+    )
     rates = stepper_rates(max(args.steps // 10, 50), args.rounds)
     base = rates["list, 1 thread"]
     shown = ", ".join(f"{k} {v:.0f} ({v / base:.2f}x)" for k, v in rates.items())

@@ -36,9 +36,10 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
 import mtnerve  # noqa: E402, F401  (registers the environments)
+from mtnerve import fast  # noqa: E402
 from mtnerve.config import load_config  # noqa: E402
-from mtnerve.models import build_model, kernels  # noqa: E402
-from mtnerve.ppo.rollout import TaskEnvs, make_env_fn, task_morphologies  # noqa: E402
+from mtnerve.envs.group import TaskEnvs, make_env_fn, task_morphologies  # noqa: E402
+from mtnerve.models import build_model  # noqa: E402
 from mtnerve.train import train  # noqa: E402
 
 
@@ -142,7 +143,9 @@ def main() -> int:
                         help="torch threads for both, and env threads for ours (default: the config's)")  # fmt: skip
     parser.add_argument("--repeats", type=int, default=3,
                         help="pairs of runs, alternating which side goes first; the ratio is the median of the pairs'")  # fmt: skip
-    parser.add_argument("overrides", nargs="*", help="dotted config overrides for our side, e.g. train.precision=bfloat16")
+    parser.add_argument(
+        "overrides", nargs="*", help="dotted config overrides for our side, e.g. train.precision=bfloat16"
+    )
     args = parser.parse_args()
     if args.repeats < 1:
         parser.error("--repeats must be at least 1")
@@ -154,10 +157,10 @@ def main() -> int:
     overrides += args.overrides
     cfg = load_config(args.config, overrides)
     threads = cfg.train.torch_threads
-    kernels_path = "fused C++" if kernels.extension() is not None else "PyTorch ops"
+    kernels_path = "fused C++" if fast.available() else "PyTorch ops"
     print(f"machine: {os.cpu_count()} cpus, torch {torch.__version__}, {threads} torch thread(s) for both sides "
           f"(ours: {cfg.train.rollout_threads} in the rollout's forward, {cfg.train.env_threads} stepping envs), precision {cfg.train.precision}, "
-          f"NerveNet step: {kernels_path} (MTNERVE_KERNELS={kernels.kernels_mode()})")  # fmt: skip
+          f"NerveNet step: {kernels_path} (MTNERVE_KERNELS={fast.mode()})")  # fmt: skip
     print(f"config: {args.config}  model={cfg.model.kind}  bodies={cfg.env.walkers + cfg.env.xml_files}  "
           f"envs={cfg.env.num_envs}  batch={cfg.batch_steps}  epochs={cfg.ppo.epochs}  minibatch={cfg.ppo.minibatch_size}")  # fmt: skip
 
@@ -210,7 +213,9 @@ def main() -> int:
     left = n / theirs - (wall - upd_s)
     need = f"{upd_s / left:.2f}x faster than now" if left > 0 else "to take no time at all, and more"
     print(f"  for ratio 1, with the rest as measured, the update would have to run {need}")
-    print(f"median pair, sb3   (PPO MlpPolicy, Walker2d-v5, 8 envs, n_steps 256, 10 epochs, batch 64): {theirs:.0f} steps/s")
+    print(
+        f"median pair, sb3   (PPO MlpPolicy, Walker2d-v5, 8 envs, n_steps 256, 10 epochs, batch 64): {theirs:.0f} steps/s"
+    )
     print(f"sps_ratio_vs_sb3={ratio:.2f}")
     return 0
 

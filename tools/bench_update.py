@@ -6,7 +6,7 @@
 On one fixed batch of random observations (2048 samples per body, the config's model) it times:
 
 - one epoch of ``PPOUpdater.update`` on NerveNet's fused C++ step and on plain PyTorch ops
-  (``mtnerve/models/kernels.py``), each with float32 and with ``train.precision=bfloat16`` matmuls;
+  (``mtnerve/fast/propagation.py``), each with float32 and with ``train.precision=bfloat16`` matmuls;
 - the rollout's policy forward (2 envs per body) on both paths and under both precisions;
 - the Adam step with PyTorch's fused kernel and with the per-parameter loop;
 - one epoch at 1 and at 2 torch threads;
@@ -38,12 +38,14 @@ import time
 
 import torch
 
+from mtnerve import fast
 from mtnerve.config import load_config
-from mtnerve.models import build_model, kernels
+from mtnerve.envs.group import task_morphologies
+from mtnerve.models import build_model
 from mtnerve.models.base import PolicyOutput, gaussian_log_prob
 from mtnerve.ppo.buffer import TaskBatch
 from mtnerve.ppo.ppo import PPOUpdater, make_minibatch, minibatch_indices, ppo_loss
-from mtnerve.ppo.rollout import sample_actions, task_morphologies
+from mtnerve.ppo.rollout import sample_actions
 from mtnerve.precision import matmul_precision
 
 
@@ -92,7 +94,7 @@ def bf16_variants_ab(updater: PPOUpdater, one: list[TaskBatch], rounds: int) -> 
     Adam through ``clip_grad_norm_`` and ``torch.optim.Adam`` instead of one C++ call. The variants
     alternate every 5 minibatches for ``rounds`` rounds, so the machine's drift hits all; -> median
     ms per minibatch of each."""
-    ext = kernels.extension()
+    ext = fast.build.extension()
     before = torch.get_float32_matmul_precision()
 
     def setup(name: str) -> None:
@@ -136,12 +138,14 @@ def product_floors(reps: int = 200) -> dict[str, float]:
             torch.set_float32_matmul_precision(setting)
             out[f"({m}, {k}) @ ({k}, {n}), {name} (us)"] = best(lambda a=a, b=b: a @ b, reps)
     torch.set_float32_matmul_precision(before)
-    ext = kernels.extension()
+    ext = fast.build.extension()
     if ext is not None:
         dG, h = torch.randn(2304, 384).bfloat16(), torch.randn(2304, 64).bfloat16()
         for name, on in (("MKL", True), ("torch.mm", False)):
             ext.set_mkl_weight_grad(on)
-            out[f"weight grad (2304x384)^T (2304x64) bf16, {name} (us)"] = best(lambda: ext.weight_grad(dG, h), reps // 10)
+            out[f"weight grad (2304x384)^T (2304x64) bf16, {name} (us)"] = best(
+                lambda: ext.weight_grad(dG, h), reps // 10
+            )
         ext.set_mkl_weight_grad(True)
     return out
 
@@ -157,8 +161,10 @@ def time_shares(fn) -> str:
     total = sum(e.self_cpu_time_total for e in events)
     mm = sum(e.self_cpu_time_total for e in events if e.key in ("aten::mm", "aten::addmm", "aten::bmm"))
     step = sum(e.self_cpu_time_total for e in events if e.key in ("_Step", "_StepBackward"))
-    return (f"matmuls {mm / total:.0%}, fused-step kernels and weight-gradient GEMMs {step / total:.0%}, "
-            f"everything else {1 - (mm + step) / total:.0%}")
+    return (
+        f"matmuls {mm / total:.0%}, fused-step kernels and weight-gradient GEMMs {step / total:.0%}, "
+        f"everything else {1 - (mm + step) / total:.0%}"
+    )
 
 
 def update_setup(config: str):
@@ -191,12 +197,18 @@ def main(argv: list[str] | None = None) -> int:
     params = list(policy.parameters())
     for p in params:
         p.grad = torch.zeros_like(p)
-    adams = {"fused": torch.optim.Adam(params, lr=0.0, fused=True), "loop": torch.optim.Adam(params, lr=0.0, foreach=False)}
+    adams = {
+        "fused": torch.optim.Adam(params, lr=0.0, fused=True),
+        "loop": torch.optim.Adam(params, lr=0.0, foreach=False),
+    }
 
-    losses = {"fused C++": loss_only(policy, batches, cfg.ppo), "PyTorch ops": loss_only(policy, batches, cfg.ppo, fused=False)}
+    losses = {
+        "fused C++": loss_only(policy, batches, cfg.ppo),
+        "PyTorch ops": loss_only(policy, batches, cfg.ppo, fused=False),
+    }
     times: dict[str, list[float]] = {}
     seconds(lambda: updater.update(batches))  # warm-up
-    fused = kernels.extension() is not None
+    fused = fast.available()
     paths = ("cpp", "torch") if fused else ("torch",)
     names = {"cpp": "fused", "torch": "pytorch"}
     tiny = fixed_batches(policy, bodies, 20)  # 10 minibatches of 2 samples per body
@@ -212,21 +224,25 @@ def main(argv: list[str] | None = None) -> int:
 
     for _ in range(args.reps):
         for path in paths:
-            kernels.set_kernels(path)
+            fast.set_mode(path)
             for precision in ("float32", "bfloat16"):
                 with matmul_precision(precision):
                     key = f"{names[path]}, {precision}"
                     times.setdefault(f"update epoch, {key} (s)", []).append(seconds(lambda: updater.update(batches)))
                     times.setdefault(f"rollout forward, {key} (ms)", []).append(1e3 * seconds(forward, 100))
-        kernels.set_kernels(paths[0])
+        fast.set_mode(paths[0])
         if fused:
             with matmul_precision("bfloat16"):
-                times.setdefault("update, per minibatch of 2 samples per body, bf16 (ms)", []).append(100 * seconds(tiny_update, 5))
+                times.setdefault("update, per minibatch of 2 samples per body, bf16 (ms)", []).append(
+                    100 * seconds(tiny_update, 5)
+                )
         for name, opt in adams.items():
             times.setdefault(f"Adam step, {name} (ms)", []).append(1e3 * seconds(opt.step, 50))
         for threads in (1, 2):
             torch.set_num_threads(threads)
-            times.setdefault(f"update epoch, {threads} thread(s) (s)", []).append(seconds(lambda: updater.update(batches)))
+            times.setdefault(f"update epoch, {threads} thread(s) (s)", []).append(
+                seconds(lambda: updater.update(batches))
+            )
         torch.set_num_threads(1)
         for k in (32, 64, 128):
             updater.cfg.minibatch_size = k * len(bodies)
@@ -234,7 +250,9 @@ def main(argv: list[str] | None = None) -> int:
             times.setdefault(f"update per sample, minibatch {k} per body (us)", []).append(1e6 * per)
         updater.cfg.minibatch_size = minibatch
         for name, loss in losses.items():
-            times.setdefault(f"PPO loss forward + backward, one minibatch, {name} (ms)", []).append(1e3 * seconds(loss, 100))
+            times.setdefault(f"PPO loss forward + backward, one minibatch, {name} (ms)", []).append(
+                1e3 * seconds(loss, 100)
+            )
 
     if fused:
         ab = bf16_variants_ab(updater, fixed_batches(policy, bodies, minibatch // len(bodies)), rounds=4 * args.reps)
@@ -250,11 +268,15 @@ def main(argv: list[str] | None = None) -> int:
             shares = time_shares(lambda: updater.update(batches))
         print(f"one update epoch on the {names[paths[0]]} path, {precision}, by op: " + shares)
     best = names[paths[0]]
-    print(f"bf16_update_speedup={med[f'update epoch, {best}, float32 (s)'] / med[f'update epoch, {best}, bfloat16 (s)']:.2f}")
+    print(
+        f"bf16_update_speedup={med[f'update epoch, {best}, float32 (s)'] / med[f'update epoch, {best}, bfloat16 (s)']:.2f}"
+    )
     if not fused:
         print("fused_update_speedup=nan (the C++ kernels did not build; see the warning above)")
         return 1
-    print(f"fused_update_speedup={med['update epoch, pytorch, float32 (s)'] / med['update epoch, fused, float32 (s)']:.2f}")
+    print(
+        f"fused_update_speedup={med['update epoch, pytorch, float32 (s)'] / med['update epoch, fused, float32 (s)']:.2f}"
+    )
     return 0
 
 

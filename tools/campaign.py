@@ -399,7 +399,10 @@ def run_campaign(campaign: Campaign, jobs: int) -> int:
                 if failed:
                     print(f"campaign: not finished: {', '.join(sorted(failed))}", flush=True)
                 return 1
-            print("campaign: every run is finished" if not others else "campaign: nothing left for this process", flush=True)
+            print(
+                "campaign: every run is finished" if not others else "campaign: nothing left for this process",
+                flush=True,
+            )
             return 0
         time.sleep(POLL_S)
 
@@ -453,7 +456,9 @@ def print_status(campaign: Campaign, jobs: int) -> None:
     for r in rows:
         rets = " ".join(f"{k[:5]} {v:.0f}" for k, v in r["returns"].items() if v is not None)
         sps = f"{r['sps']:.0f}" if r["sps"] else "?"
-        print(f"{r['name']:<{width}}  {r['state']:<8} {r['steps']:>8}/{r['target']:<8} {sps:>6} {_hours(r['left_s']):>7}  {rets}")
+        print(
+            f"{r['name']:<{width}}  {r['state']:<8} {r['steps']:>8}/{r['target']:<8} {sps:>6} {_hours(r['left_s']):>7}  {rets}"
+        )
     left = sum(r["left_s"] for r in rows)
     n_done = sum(r["state"] == "finished" for r in rows)
     print(f"{n_done}/{len(rows)} runs finished; about {_hours(left)} of one process left, "

@@ -104,9 +104,14 @@ def check(name: str, spec: WalkerSpec, episodes: int, seed: int) -> dict:
     m = b.model
     rng = np.random.default_rng(seed)
     zero = np.zeros(m.nu)
-    row: dict = {"walker": name, "nq": m.nq, "nu": m.nu, "bodies": m.nbody - 1,
-                 "mass": float(m.body_mass.sum()),
-                 "gears": "/".join(f"{g:g}" for g in sorted(set(m.actuator_gear[:, 0])))}
+    row: dict = {
+        "walker": name,
+        "nq": m.nq,
+        "nu": m.nu,
+        "bodies": m.nbody - 1,
+        "mass": float(m.body_mass.sum()),
+        "gears": "/".join(f"{g:g}" for g in sorted(set(m.actuator_gear[:, 0]))),
+    }
     b.reset()
     row["torso_z"] = float(b.data.xpos[b.torso, 2])
     row["clear"] = b.clearance()

@@ -52,7 +52,9 @@ def final_returns(run_dir: Path, last: int) -> tuple[int, dict[str, float | None
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--pair", nargs=3, action="append", metavar=("LABEL", "MULTI", "SINGLE"), required=True)
-    parser.add_argument("--last", type=int, default=40, help="logged iterations averaged per run (default 40, the paper's)")
+    parser.add_argument(
+        "--last", type=int, default=40, help="logged iterations averaged per run (default 40, the paper's)"
+    )
     parser.add_argument("--out", type=Path, help="also write the table to this Markdown file")
     args = parser.parse_args(argv)
     if args.last < 1:
@@ -77,7 +79,9 @@ def main(argv: list[str] | None = None) -> int:
                     (m is None, s is None), "multi-task and single-task runs"
                 )
                 cells = [f"{r:.0f}" if r is not None else "–" for r in (m, s)]
-                lines.append(f"| {walker} | {cells[0]} | {cells[1]} ({s_step}) | n/a (no finished episode in the {which}) |")
+                lines.append(
+                    f"| {walker} | {cells[0]} | {cells[1]} ({s_step}) | n/a (no finished episode in the {which}) |"
+                )
                 print(f"multitask_ratio: {label}: no finished {walker} episode in the {which}; "
                       "it is left out of the mean", file=sys.stderr)  # fmt: skip
                 continue

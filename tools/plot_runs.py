@@ -37,7 +37,7 @@ def read_run(run_dir: Path, metric: str) -> tuple[str, dict[str, tuple[list[int]
             continue
         for key, value in row.items():
             if key.startswith(prefix) and value is not None and math.isfinite(value):
-                xs, ys = curves.setdefault(key[len(prefix):], ([], []))
+                xs, ys = curves.setdefault(key[len(prefix) :], ([], []))
                 xs.append(int(row["global_step"]))
                 ys.append(float(value))
     return f"{kind} ({run_dir.resolve().name})", curves
@@ -99,7 +99,7 @@ def figure(run_dirs: list[Path], metric: str = "return", smooth: int = 1):
         ax.set_xlabel("global step (env steps, all bodies)")
         ax.set_ylabel(f"episode {metric}")
         ax.grid(alpha=0.3)
-    for ax in list(axes.flat)[len(walkers):]:
+    for ax in list(axes.flat)[len(walkers) :]:
         ax.axis("off")
     handles = [Line2D([], [], color=c, lw=1.4, label=label) for c, label in zip(color, labels)]
     fig.legend(handles=handles, loc="upper center", ncol=max(1, min(len(runs), 4)), frameon=False, fontsize=9)

@@ -38,13 +38,18 @@ def write_video(frames: list[np.ndarray], out: Path, fps: float) -> Path:
             imageio.mimwrite(out, frames, fps=fps, macro_block_size=1)
             return out
         gif = out.with_suffix(".gif")
-        print(f"render: ffmpeg is not available (pip install imageio-ffmpeg); writing a GIF instead: {gif}", file=sys.stderr)
+        print(
+            f"render: ffmpeg is not available (pip install imageio-ffmpeg); writing a GIF instead: {gif}",
+            file=sys.stderr,
+        )
         out = gif
     imageio.mimwrite(out, frames, duration=1000.0 / fps, loop=0)  # duration: ms per frame (pillow)
     return out
 
 
-def render(checkpoint, out: Path, env_id=None, xml_file=None, steps=1000, seed=0, fps=25.0, width=480, height=352) -> Path:
+def render(
+    checkpoint, out: Path, env_id=None, xml_file=None, steps=1000, seed=0, fps=25.0, width=480, height=352
+) -> Path:
     from mtnerve.evaluate import make_eval_env, run_episode
     from mtnerve.inference import load_policy
 
@@ -64,7 +69,10 @@ def render(checkpoint, out: Path, env_id=None, xml_file=None, steps=1000, seed=0
     finally:
         env.close()
     written = write_video(frames, out, 1.0 / (env.unwrapped.dt * stride))
-    print(f"render: {length} steps, return {ret:.1f}, distance {dist:.2f} m; {len(frames)} frames → {written}", file=sys.stderr)
+    print(
+        f"render: {length} steps, return {ret:.1f}, distance {dist:.2f} m; {len(frames)} frames → {written}",
+        file=sys.stderr,
+    )
     return written
 
 

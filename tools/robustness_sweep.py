@@ -26,7 +26,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0, help="episode i of every cell resets with seed S+i")
     p.add_argument("--out", type=Path, required=True, help="output folder (reused to resume)")
     p.add_argument("--workers", type=int, default=2, help="processes, one torch thread each (default 2)")
-    p.add_argument("--grid", nargs="+", type=float, default=list(DEFAULT_GRID), help="symmetric factors besides the study's")
+    p.add_argument(
+        "--grid", nargs="+", type=float, default=list(DEFAULT_GRID), help="symmetric factors besides the study's"
+    )
     p.add_argument("--no-study", action="store_true", help="only the --grid factors, not the study's levels")
     p.add_argument("--max-steps", type=int, help="cut episodes after this many steps (quick looks only)")
     return p
@@ -49,18 +51,33 @@ def main(argv: list[str] | None = None) -> int:
     # on the way out instead of left running its cells, and the finished cells stay for a rerun.
     previous = signal.signal(signal.SIGTERM, _interrupt)
     try:
-        result = run_sweep(args.checkpoint, args.out, walkers=args.walkers, episodes=args.episodes, seed=args.seed,
-                           grid=args.grid, study=not args.no_study, workers=args.workers, max_steps=args.max_steps)
+        result = run_sweep(
+            args.checkpoint,
+            args.out,
+            walkers=args.walkers,
+            episodes=args.episodes,
+            seed=args.seed,
+            grid=args.grid,
+            study=not args.no_study,
+            workers=args.workers,
+            max_steps=args.max_steps,
+        )
     except (CheckpointError, ValueError) as exc:
         print(f"robustness_sweep: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
-        print(f"robustness_sweep: interrupted; finished cells are in {args.out / 'cells.jsonl'}, "
-              "rerun the same command to compute the rest", file=sys.stderr)
+        print(
+            f"robustness_sweep: interrupted; finished cells are in {args.out / 'cells.jsonl'}, "
+            "rerun the same command to compute the rest",
+            file=sys.stderr,
+        )
         return 130
     finally:
         signal.signal(signal.SIGTERM, previous)
-    print(f"{len(result.computed)} cells computed, {result.skipped} already done; results in {result.out}", file=sys.stderr)
+    print(
+        f"{len(result.computed)} cells computed, {result.skipped} already done; results in {result.out}",
+        file=sys.stderr,
+    )
     print((result.out / "summary.md").read_text())
     return 0
 

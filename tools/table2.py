@@ -8,8 +8,9 @@ five walkers) by its model kind, a single-task run by its model kind and walker.
 walker is the mean over its last ``--last`` logged iterations (40, as the paper) of ``return/<walker>``
 (each the mean of the latest finished episodes); metres per episode likewise from ``distance/<walker>``.
 Multi-task runs of one model over several seeds are averaged (each seed is listed too). The ratio is
-multi-task ÷ single-task of the same model (MLP Sharing's denominator is the single-task MLP); a run
-that has not reached its total is marked with the share of it done.
+multi-task ÷ single-task of the same model (MLP Sharing's denominator is the single-task MLP), given
+once the single-task run has finished; a run that has not reached its total is marked with the share
+of it done.
 
 Writes the Markdown between ``<!-- table2:begin -->`` and ``<!-- table2:end -->`` in ``--doc`` (or
 prints it), and one learning-curve panel per walker to ``--plot``: every multi-task model (reward
@@ -115,9 +116,9 @@ def tables(runs: list[Run], last: int) -> tuple[str, float]:
             cell = f"{_fmt(ret)} ({_fmt(dist, 1)} m)"
             den_run = single.get((SINGLE_OF.get(kind, ""), w))
             den = den_run.final("return", w, last) if den_run else None
-            if ret is not None and den is not None and den > 0:
+            if ret is not None and den is not None and den > 0 and den_run.done >= 1:  # finished denominators only
                 ratios.append(100 * ret / den)
-                cell += f", {100 * ret / den:.0f}%" + _progress([den_run])
+                cell += f", {100 * ret / den:.0f}%"
             if kind in PAPER_RATIO:
                 cell += f" [{PAPER_RATIO[kind][i]:.0f}%]"
             cells.append(cell)
@@ -126,7 +127,9 @@ def tables(runs: list[Run], last: int) -> tuple[str, float]:
             nervenet_mean = mean_ratio
         paper = f" [{PAPER_MEAN[kind]:.1f}%]" if kind in PAPER_MEAN else ""
         label = f"{LABELS[kind]} multi-task, seed{'s' if len(group) > 1 else ''} {seeds}{_progress(group)}"
-        lines.append(f"| {label} | " + " | ".join(cells) + f" | {_fmt(mean_ratio, 1)}{'%' if mean_ratio else ''}{paper} |")
+        lines.append(
+            f"| {label} | " + " | ".join(cells) + f" | {_fmt(mean_ratio, 1)}{'%' if mean_ratio else ''}{paper} |"
+        )
     for kind in ["nervenet", "mlp"]:
         cells, have = [], []
         for w in WALKERS:
@@ -135,7 +138,9 @@ def tables(runs: list[Run], last: int) -> tuple[str, float]:
                 cells.append("–")
                 continue
             have.append(r)
-            cells.append(f"{_fmt(r.final('return', w, last))} ({_fmt(r.final('distance', w, last), 1)} m){_progress([r])}")
+            cells.append(
+                f"{_fmt(r.final('return', w, last))} ({_fmt(r.final('distance', w, last), 1)} m){_progress([r])}"
+            )
         if have:
             lines.append(f"| {LABELS[kind]} single-task, seed 0 | " + " | ".join(cells) + " | |")
     lines.append("")
@@ -146,7 +151,9 @@ def tables(runs: list[Run], last: int) -> tuple[str, float]:
     for r in runs:
         if r.multitask:
             cells = [f"{_fmt(r.final('return', w, last))} ({_fmt(r.final('distance', w, last), 1)} m)" for w in WALKERS]
-            lines.append(f"| {r.name} | " + " | ".join(cells) + f" | {r.rows[-1]['global_step']:,} ({100 * r.done:.0f}%) |")
+            lines.append(
+                f"| {r.name} | " + " | ".join(cells) + f" | {r.rows[-1]['global_step']:,} ({100 * r.done:.0f}%) |"
+            )
     return "\n".join(lines), nervenet_mean
 
 
@@ -163,11 +170,18 @@ def plot(runs: list[Run], out: Path, smooth: int = 5) -> None:
         for r in runs:
             if w not in r.walkers:
                 continue
-            pts = [(row["global_step"] / len(r.walkers), row[f"return/{w}"]) for row in r.rows if row.get(f"return/{w}") is not None]
+            pts = [
+                (row["global_step"] / len(r.walkers), row[f"return/{w}"])
+                for row in r.rows
+                if row.get(f"return/{w}") is not None
+            ]
             if not pts:
                 continue
             xs, ys = zip(*pts)
-            ys = [sum(ys[max(0, i - smooth + 1) : i + 1]) / len(ys[max(0, i - smooth + 1) : i + 1]) for i in range(len(ys))]
+            ys = [
+                sum(ys[max(0, i - smooth + 1) : i + 1]) / len(ys[max(0, i - smooth + 1) : i + 1])
+                for i in range(len(ys))
+            ]
             style = "-" if r.multitask else "--"
             label = f"{LABELS[r.kind]} {'multi' if r.multitask else 'single'} s{r.seed}"
             ax.plot(xs, ys, style, color=colours[r.kind], alpha=0.9 if r.seed == 0 else 0.5, lw=1.2, label=label)

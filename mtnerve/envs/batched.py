@@ -99,6 +99,11 @@ class WalkerBatch:
         self.ctrl = self.batch.bind("ctrl")
         self.xpos = self.batch.bind("xpos")
         self.site_xpos = self.batch.bind("site_xpos") if first.model.nsite else np.zeros((self.n, 0, 3))
+        # The generated bodies' extra terms (mtnerve.bodies); the walkers have neither.
+        self.contact_cost_weight = first.contact_cost_weight
+        self.cfrc_ext = self.batch.bind("cfrc_ext") if self.contact_cost_weight else None
+        self.forward_body = first._forward_body
+        self.narrow_idx, self.narrow_half = first.reset_qpos_noise
 
         m = first.morphology
         self.frame_skip, self.dt = first.frame_skip, first.dt
@@ -113,6 +118,13 @@ class WalkerBatch:
         self.obs = np.zeros((self.n, m.obs_dim), dtype=np.float32)
 
     # ------------------------------------------------------------------ the env step, n at a time
+    def _world_x(self) -> np.ndarray:
+        """Every simulation's rewarded x ``(n,)``, a new array: the root's x joint, or the forward body's
+        world x where the task names one (as :meth:`WalkerEnv.torso_x`)."""
+        if self.forward_body is not None:
+            return self.xpos[:, self.forward_body, 0].copy()
+        return self.x_sign * self.qpos[:, self.x_col]
+
     def _observe(self) -> np.ndarray:
         """Every simulation's observation ``(n, obs_dim)`` float32, as ``WalkerEnv._obs``."""
         return self.morphology.observe(np.concatenate([self.qpos, self.qvel], axis=1))
@@ -136,8 +148,12 @@ class WalkerBatch:
                 self.qvel[j] = self.init_qvel + rng.uniform(-n, n, nv)
             else:
                 self.qvel[j] = self.init_qvel + n * rng.standard_normal(nv)
+            if len(self.narrow_idx):  # as WalkerEnv.reset: after the rest, from the same generator
+                self.qpos[j, self.narrow_idx] = self.init_qpos[self.narrow_idx] + rng.uniform(
+                    -self.narrow_half, self.narrow_half
+                )
         self.batch.forward(ids)
-        self.x_start[ids] = self.x_sign * self.qpos[ids, self.x_col]
+        self.x_start[ids] = self._world_x()[ids]
         self.elapsed[ids] = 0
         self.obs[ids] = self._observe()[ids]
         return self.obs
@@ -151,10 +167,10 @@ class WalkerBatch:
         a = np.asarray(actions, dtype=np.float64)
         if a.shape != self.ctrl.shape:
             raise ValueError(f"actions have shape {a.shape}, expected {self.ctrl.shape}")
-        x_before = self.x_sign * self.qpos[:, self.x_col]  # a new array: the world x, as WalkerEnv.torso_x
+        x_before = self._world_x()  # a new array: the world x, as WalkerEnv.torso_x
         self.ctrl[:] = a
         self.batch.step(nstep=self.frame_skip)
-        x_after = self.x_sign * self.qpos[:, self.x_col]
+        x_after = self._world_x()
 
         forward = (x_after - x_before) / self.dt
         terminated = self._unhealthy(self.qpos, self.qvel, self.xpos, self.site_xpos)
@@ -162,6 +178,10 @@ class WalkerBatch:
         # One np.dot per row: the same sum, in the same order, as WalkerEnv.step's.
         ctrl = -self.ctrl_cost_weight * np.array([np.dot(row, row) for row in a])
         reward = forward + alive + ctrl
+        if self.cfrc_ext is not None:  # row by row, the same sum as WalkerEnv.step's
+            reward += -self.contact_cost_weight * np.array(
+                [np.square(np.clip(f, -1.0, 1.0)).sum() for f in self.cfrc_ext]
+            )
         distance = x_after - self.x_start
         self.obs[:] = self._observe()
 
@@ -204,4 +224,5 @@ def _task_constants(env: WalkerEnv) -> tuple:
     m = env.model
     return (env.morphology.name, env.morphology.obs_dim, env.morphology.act_dim, m.nq, m.nv, m.nu, m.nbody,
             m.nsite, env.frame_skip, env.dt, env.alive_bonus, env.ctrl_cost_weight, env.reset_noise,
-            env.reset_noise_kind, env.termination)  # fmt: skip
+            env.reset_noise_kind, env.termination, env.contact_cost_weight, env.forward_body,
+            env.reset_qpos_noise[0].tolist(), env.reset_qpos_noise[1].tolist())  # fmt: skip

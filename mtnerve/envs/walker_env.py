@@ -20,6 +20,7 @@ import mujoco
 import numpy as np
 import torch
 
+from mtnerve.bodies import FAMILIES, body_spec, parse_body_name
 from mtnerve.morphology import Morphology, MorphologyError, compile_mjcf
 from mtnerve.walkers import WALKER_SPECS, TerminationRule, unhealthy_check
 
@@ -28,11 +29,19 @@ class WalkerEnv(gym.Env):
     """Locomotion on one body. Give ``walker`` (one of :data:`mtnerve.WALKERS`) or ``xml_file``.
 
     Args:
-        walker: name of one of the five bundled walkers; sets the file and the task constants.
+        walker: name of one of the five bundled walkers, or of a generated family body
+            (``"Centipede-8"``, ``"CpCentipede-8"``, ``"Snake-4"``: :mod:`mtnerve.bodies`); sets the
+            file and the task constants.
         xml_file: any MJCF body (used when ``walker`` is None).
-        frame_skip: physics steps per control step (4 → dt = 0.008 s at timestep 0.002).
+        frame_skip: physics steps per control step (4 → dt = 0.008 s at timestep 0.002); default from
+            the spec, else 4.
         ctrl_cost: weight ``c`` of ``c·‖a‖²``; default from the walker's spec, else 1e-3.
-        alive_bonus: reward per step while healthy.
+        alive_bonus: reward per step while healthy; default from the spec, else 1.
+        contact_cost: weight of ``Σ clip(cfrc_ext, ±1)²`` (MuJoCo computes ``cfrc_ext`` in a step only
+            when the model has an acceleration-stage sensor, as the Centipede files do); default from
+            the spec, else 0 (no term).
+        forward_body: the body whose world x is rewarded and measured (a Centipede's front torso);
+            default from the spec, else the root's x slide or free joint.
         reset_noise, reset_noise_kind: see :class:`mtnerve.walkers.WalkerSpec`.
         termination: a :class:`TerminationRule` (or its fields as a dict); for a user's body the default
             ends an episode only on a non-finite state.
@@ -49,9 +58,11 @@ class WalkerEnv(gym.Env):
         walker: str | None = None,
         xml_file: str | Path | None = None,
         *,
-        frame_skip: int = 4,
+        frame_skip: int | None = None,
         ctrl_cost: float | None = None,
-        alive_bonus: float = 1.0,
+        alive_bonus: float | None = None,
+        contact_cost: float | None = None,
+        forward_body: str | None = None,
         reset_noise: float | None = None,
         reset_noise_kind: str | None = None,
         termination: TerminationRule | dict | None = None,
@@ -62,11 +73,18 @@ class WalkerEnv(gym.Env):
         width: int = 480,
         height: int = 360,
     ) -> None:
+        narrowed: tuple[tuple[str, int, float], ...] = ()
         if walker is not None:
-            if walker not in WALKER_SPECS:
-                raise ValueError(f"unknown walker {walker!r}; choose one of {list(WALKER_SPECS)}")
-            spec = WALKER_SPECS[walker]
+            if walker not in WALKER_SPECS and parse_body_name(walker) is None:
+                raise ValueError(f"unknown walker {walker!r}; choose one of {list(WALKER_SPECS)} "
+                                 f"or a body family size ({', '.join(f + '-<N>' for f in FAMILIES)})")  # fmt: skip
+            spec = body_spec(walker)  # a family body of an unsupported size raises, naming it
             xml_file = spec.xml_path
+            frame_skip = spec.frame_skip if frame_skip is None else frame_skip
+            alive_bonus = spec.alive_bonus if alive_bonus is None else alive_bonus
+            contact_cost = spec.contact_cost if contact_cost is None else contact_cost
+            forward_body = spec.forward_body if forward_body is None else forward_body
+            narrowed = spec.reset_qpos_noise
             ctrl_cost = spec.ctrl_cost if ctrl_cost is None else ctrl_cost
             reset_noise = spec.reset_noise if reset_noise is None else reset_noise
             reset_noise_kind = reset_noise_kind or spec.reset_noise_kind
@@ -77,19 +95,23 @@ class WalkerEnv(gym.Env):
         else:
             name = Path(xml_file).stem
         if not all(np.isfinite(x) and x > 0 for x in (mass_scale, strength_scale)):  # inf/nan: a nan episode
-            raise ValueError(f"mass_scale and strength_scale must be positive and finite, got {mass_scale}, {strength_scale}")
+            raise ValueError(
+                f"mass_scale and strength_scale must be positive and finite, got {mass_scale}, {strength_scale}"
+            )
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
         if isinstance(termination, dict):
             termination = TerminationRule(**termination)
         self.termination = termination or TerminationRule()
         self.ctrl_cost_weight = 1e-3 if ctrl_cost is None else float(ctrl_cost)
-        self.alive_bonus = float(alive_bonus)
+        self.alive_bonus = 1.0 if alive_bonus is None else float(alive_bonus)
+        self.contact_cost_weight = 0.0 if contact_cost is None else float(contact_cost)
+        self.forward_body = forward_body
         self.reset_noise = 0.005 if reset_noise is None else float(reset_noise)
         self.reset_noise_kind = reset_noise_kind or "uniform"
         if self.reset_noise_kind not in ("uniform", "cheetah"):
             raise ValueError(f"reset_noise_kind must be 'uniform' or 'cheetah', got {self.reset_noise_kind!r}")
-        self.frame_skip = int(frame_skip)
+        self.frame_skip = 4 if frame_skip is None else int(frame_skip)
         self.mass_scale, self.strength_scale = float(mass_scale), float(strength_scale)
 
         # Compiled once: the Morphology is read from the same model (before any scaling edits it).
@@ -108,6 +130,9 @@ class WalkerEnv(gym.Env):
         self.init_qpos = self.model.qpos0.copy()
         self.init_qvel = np.zeros(self.model.nv)
         self._x_start = 0.0
+        # The forward body's id (None: the root's x joint), and the qpos entries a spec redraws narrower.
+        self._forward_body = None if forward_body is None else self.model.body(forward_body).id
+        self.reset_qpos_noise = reset_qpos_entries(self.model, narrowed)
         self._unhealthy = unhealthy_check(self.termination, self.model, self._root_body, self.morphology.pitch_qpos)
 
         obs_dim = self.morphology.obs_dim
@@ -126,7 +151,10 @@ class WalkerEnv(gym.Env):
 
     # ------------------------------------------------------------------ accessors (dm_control style)
     def torso_x(self) -> float:
-        """The root's world x (its x slide's qpos, negated if the slide's axis is -x)."""
+        """The root's world x (its x slide's qpos, negated if the slide's axis is -x), or the forward
+        body's world x where the task names one (as ``mj_step`` leaves ``xpos``: one substep behind)."""
+        if self._forward_body is not None:
+            return float(self.data.xpos[self._forward_body, 0])
         m = self.morphology
         return float(m.root_x_sign * self.data.qpos[m.root_x_qpos])
 
@@ -152,6 +180,9 @@ class WalkerEnv(gym.Env):
             self.data.qvel[:] = self.init_qvel + rng.uniform(-n, n, self.model.nv)
         else:
             self.data.qvel[:] = self.init_qvel + n * rng.standard_normal(self.model.nv)
+        idx, half = self.reset_qpos_noise
+        if len(idx):  # drawn after the rest, so bodies without narrowed entries draw as before
+            self.data.qpos[idx] = self.init_qpos[idx] + rng.uniform(-half, half)
         mujoco.mj_forward(self.model, self.data)
         self._x_start = self.torso_x()
         return self._obs(), {"x_position": self._x_start, "distance": 0.0}
@@ -170,6 +201,10 @@ class WalkerEnv(gym.Env):
         alive = self.alive_bonus if healthy else 0.0
         ctrl = -self.ctrl_cost_weight * float(np.dot(action, action))
         reward = forward + alive + ctrl
+        contact = None
+        if self.contact_cost_weight:  # only bodies that set it: the walkers' sum stays exactly as it was
+            contact = -self.contact_cost_weight * float(np.square(np.clip(self.data.cfrc_ext, -1.0, 1.0)).sum())
+            reward += contact
         info = {
             "reward_forward": forward,
             "reward_alive": alive,
@@ -178,6 +213,8 @@ class WalkerEnv(gym.Env):
             "x_velocity": forward,
             "distance": x_after - self._x_start,
         }
+        if contact is not None:
+            info["reward_contact"] = contact
         return self._obs(), reward, not healthy, False, info
 
     # ------------------------------------------------------------------ exact resume
@@ -227,8 +264,20 @@ class WalkerEnv(gym.Env):
         return {
             "morphology": self.morphology.describe(),
             "ctrl_cost": self.ctrl_cost_weight,
+            "contact_cost": self.contact_cost_weight,
+            "alive_bonus": self.alive_bonus,
+            "forward_body": self.forward_body,
             "frame_skip": self.frame_skip,
             "mass_scale": self.mass_scale,
             "strength_scale": self.strength_scale,
             "termination": asdict(self.termination),
         }
+
+
+def reset_qpos_entries(
+    model: mujoco.MjModel, narrowed: tuple[tuple[str, int, float], ...]
+) -> tuple[np.ndarray, np.ndarray]:
+    """``(qpos indices (k,), half-widths (k,))`` of a spec's ``reset_qpos_noise`` entries
+    ``(joint name, offset within its qpos, half-width)`` in ``model``."""
+    idx = [int(model.jnt_qposadr[model.joint(j).id]) + off for j, off, _ in narrowed]
+    return np.asarray(idx, dtype=np.int64), np.asarray([h for _, _, h in narrowed], dtype=np.float64)

@@ -111,7 +111,9 @@ class BodyGraph:
             pad = 1 if _PAD_VALUE.get(t, 0.0) == 1.0 else 0
             rel = np.where(is_obs[None], 2 + copies[:, None, None] * m.obs_dim + fidx[None], pad)
             out["x_rel"][t] = rel.reshape(-1, fidx.shape[1])
-            out["x_obs"][t] = np.broadcast_to(is_obs[None], (K,) + fidx.shape).reshape(-1, fidx.shape[1]).astype(np.int64)
+            out["x_obs"][t] = (
+                np.broadcast_to(is_obs[None], (K,) + fidx.shape).reshape(-1, fidx.shape[1]).astype(np.int64)
+            )
         for et in self.edge_types:
             s, _, d = et
             ei = self.edge_index[et]
@@ -359,7 +361,9 @@ class GraphBatch:
             s, _, d = et
             out[et].edge_index = self.edge_index[et]
             per_graph = np.repeat([g.edge_index[et].shape[1] for g in self.bodies], self.counts)
-            slice_dict[et] = {"edge_index": torch.from_numpy(np.concatenate([[0], np.cumsum(per_graph)]).astype(np.int64))}
+            slice_dict[et] = {
+                "edge_index": torch.from_numpy(np.concatenate([[0], np.cumsum(per_graph)]).astype(np.int64))
+            }
             inc = torch.stack([self.ptr[s][:-1], self.ptr[d][:-1]], dim=1).unsqueeze(-1)  # (G, 2, 1)
             inc_dict[et] = {"edge_index": inc}
         out._slice_dict = slice_dict
@@ -368,7 +372,9 @@ class GraphBatch:
         return out
 
     def _tiled_action_to_joint(self) -> Tensor:
-        return torch.from_numpy(np.concatenate([np.tile(g.action_to_joint, k) for g, k in zip(self.bodies, self.counts)]))
+        return torch.from_numpy(
+            np.concatenate([np.tile(g.action_to_joint, k) for g, k in zip(self.bodies, self.counts)])
+        )
 
     def _action_ptr(self) -> Tensor:
         per_graph = np.repeat([g.morphology.act_dim for g in self.bodies], self.counts)

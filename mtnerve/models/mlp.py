@@ -83,11 +83,15 @@ class MLPPolicy(_MLPPolicy):
 class _SharedHidden(nn.Module):
     """Per-body first layer → shared hidden layers → per-body output layer, for one head."""
 
-    def __init__(self, first: nn.ModuleList, first_bias: nn.Parameter | None, widths: list[int], outs: list[int], gain: float):
+    def __init__(
+        self, first: nn.ModuleList, first_bias: nn.Parameter | None, widths: list[int], outs: list[int], gain: float
+    ):
         super().__init__()
         self.first = first
         self.first_bias = first_bias
-        self.hidden = mlp(widths[0], widths[1:-1], widths[-1], out_activation=True) if len(widths) > 1 else nn.Identity()
+        self.hidden = (
+            mlp(widths[0], widths[1:-1], widths[-1], out_activation=True) if len(widths) > 1 else nn.Identity()
+        )
         self.out = nn.ModuleList([ortho_linear(widths[-1], a, gain) for a in outs])
 
     def forward(self, obs: Sequence[Tensor], tasks: list[int]) -> list[Tensor]:

@@ -13,10 +13,10 @@ parent's message + the mean of its children's messages" under mean aggregation.
 
 The whole mixed-body batch is one :class:`~mtnerve.graph.GraphBatch`; the index plans of every step
 (which message rows each node sums, the inverse in-degrees for ``mean``) are built once per batch
-structure, since the graphs are fixed. The default network (one-Linear messages, mean/sum
-aggregation, GRU) runs each step as :func:`mtnerve.models.kernels.propagation_step`: fused C++ CPU
-kernels with a hand-written backward, or the same math in PyTorch ops where they are not built. Other
-variants take the generic path: ``index_select`` + ``index_add_`` over one message table per source type.
+structure, since the graphs are fixed. Each step's reference is :meth:`GraphNetwork._step` (messages,
+``index_select`` + ``index_add_`` over one message table per source type, update); the default network
+(one-Linear messages, mean/sum aggregation, GRU) runs on the fast backend's fused C++ step instead where
+:func:`mtnerve.fast.propagation.supports` says it computes it.
 
 TreeNet (the paper's baseline) is the same network on a star graph (root ↔ every joint) with one
 propagation step.
@@ -25,14 +25,15 @@ propagation step.
 from __future__ import annotations
 
 from collections.abc import Sequence
+from contextlib import nullcontext
 from pathlib import Path
 
 import numpy as np
 import torch
 from torch import Tensor, nn
 
+from mtnerve import fast
 from mtnerve.graph import GraphBatch, GraphBatchCache, star_edge_types
-from mtnerve.models import kernels
 from mtnerve.models.base import Body, Policy, PolicyOutput
 from mtnerve.models.config import MODEL_CHOICES, ModelConfig
 from mtnerve.models.layers import POLICY_GAIN, VALUE_GAIN, mlp, ortho_linear
@@ -123,16 +124,19 @@ class GraphNetwork(nn.Module):
         update_types = sorted({t for u in updated for t in u}, key=list(node_types).index)
         # Outgoing edge types of each source type, in a fixed order: row j of a source's message block.
         self.out_edges = {t: [et for et in self.edge_types if et[0] == t] for t in self.node_types}
-        self.fused = cfg.message == "mlp" and not cfg.message_layers
-        # The default network runs as kernels.propagation_step (mean/sum aggregation only: it sums messages).
-        self.fused_gru = self.fused and cfg.update == "gru" and cfg.aggregation != "max"
+        # One Linear per source type computes the messages of all its edge types (a column block each).
+        self.linear_messages = cfg.message == "mlp" and not cfg.message_layers
+        self.variant = fast.propagation.Variant(cfg.message, tuple(cfg.message_layers), cfg.aggregation, cfg.update)
+        # Under train.precision=bfloat16 the variants the fused step computes run their propagation in bf16
+        # (its tables; here autocast), so that both paths of a variant compute the same function; others stay float32.
+        self.bf16_step = self.variant in fast.propagation.SUPPORTED
 
         self.input = nn.ModuleDict(
             {t: mlp(len(NODE_FEATURES[t]), cfg.input_layers, d, out_activation=True) for t in self.node_types}
         )
         if cfg.message == "attention":
             self.message = nn.ModuleDict({_key(et): EdgeAttention(d) for et in self.edge_types})
-        elif self.fused:  # one Linear per source type computes the messages of all its edge types
+        elif self.linear_messages:
             self.message = nn.ModuleDict(
                 {t: nn.Sequential(ortho_linear(d, d * len(es)), nn.Tanh()) for t, es in self.out_edges.items() if es}
             )
@@ -188,7 +192,6 @@ class GraphNetwork(nn.Module):
         plan = {
             "edges": edges,
             "by_source": by_source,
-            "step": self._step_spec(dst_types, by_source, n, acc) if self.fused_gru and by_source else None,
             "sizes": [n[t] for t in dst_types],
             "n_all": acc,
             "per_type": per_type,
@@ -196,18 +199,23 @@ class GraphNetwork(nn.Module):
         gb.derived[key] = plan
         return plan
 
-    def _step_spec(self, dst_types: tuple[str, ...], by_source: dict, n: dict[str, int], n_dst: int) -> kernels.StepSpec:
-        """The :class:`~mtnerve.models.kernels.StepSpec` of a step of the fused default network."""
+    def _fast_spec(self, gb: GraphBatch, dst_types: tuple[str, ...], plan: dict) -> fast.propagation.StepSpec:
+        """The fused step's :class:`~mtnerve.fast.propagation.StepSpec` of a step that updates ``dst_types``
+        (built on first use, kept in the step's plan)."""
+        spec = plan.get("fast_spec")
+        if spec is not None:
+            return spec
+        n, by_source = gb.num_nodes, plan["by_source"]
         sources = tuple(by_source)
         slots = {t: len(self.out_edges[t]) if t in self.message else 0 for t in self.node_types}
-        aggregation = kernels.AggregationPlan(
+        aggregation = fast.propagation.AggregationPlan(
             [n[t] * slots[t] for t in sources],
             [by_source[t][0].numpy() for t in sources],
             [by_source[t][1].numpy() for t in sources],
             [by_source[t][2].numpy() for t in sources],
-            n_dst,
+            plan["n_all"],
         )
-        return kernels.StepSpec(
+        spec = plan["fast_spec"] = fast.propagation.StepSpec(
             in_types=tuple(t for t in self.node_types if t in sources or t in dst_types),
             sources=sources,
             dst_types=dst_types,
@@ -216,55 +224,46 @@ class GraphNetwork(nn.Module):
             has_update={t: t in self.update for t in self.node_types},
             aggregation=aggregation,
         )
+        return spec
 
     # ------------------------------------------------------------------ forward
     def forward(self, gb: GraphBatch, x: dict[str, Tensor]) -> dict[str, Tensor]:
         """x ``{type: (N_t, F_t)}`` → final states ``{type: (N_t, d)}`` of the ``outputs`` types."""
         h = {t: self.input[t](x[t]).float() for t in self.node_types}  # float32 even under an outer autocast
-        if self.fused_gru:
-            return self._forward_fused_gru(gb, h)
+        step_params = [*self.message.parameters(), *self.update.parameters()]
+        weights = self._fast_weights() if fast.propagation.supports(self.variant, [*h.values(), *step_params]) else None
         for step in range(self.steps):
             dst_types = self.updated[step]
-            m = self._aggregate(h, dst_types, self._plan(gb, dst_types))
-            if self.update_kind == "gru":
-                new = {t: self.update[t](m[t], h[t]) for t in dst_types}
+            plan = self._plan(gb, dst_types)
+            if weights is not None and plan["by_source"]:
+                h = fast.propagation.step(self._fast_spec(gb, dst_types, plan), h, weights, self.d)
             else:
-                new = {t: self.update[t](torch.cat([m[t], h[t]], dim=-1)) for t in dst_types}
-            h = new  # types not updated at this step are never read again
+                h = self._step(h, dst_types, plan)  # types not updated at this step are never read again
         return h
 
-    def _forward_fused_gru(self, gb: GraphBatch, h: dict[str, Tensor]) -> dict[str, Tensor]:
-        """The default network (one-Linear tanh messages, mean/sum aggregation, GRU updates), one
-        :func:`~mtnerve.models.kernels.propagation_step` per step: fused C++ kernels with a hand-written
-        backward where they build (one matmul per node type computes its message and ``W_hh``
-        projections together), else the same math in PyTorch ops (``nn.GRUCell``'s, with its parameters)."""
-        weights: kernels.Weights = {t: {} for t in self.node_types}
+    def _step(self, h: dict[str, Tensor], dst_types: tuple[str, ...], plan: dict) -> dict[str, Tensor]:
+        """One propagation step, the reference: every edge's message, aggregated per destination node
+        and edge type (summed over edge types), then each updated type's update. ``h`` ``{type: (N_t, d)}``
+        → ``{type: (N_t, d)}`` for ``dst_types``."""
+        with propagation_autocast() if self.bf16_step else nullcontext():
+            m = self._aggregate(h, dst_types, plan)
+            if self.update_kind == "gru":
+                return {t: self.update[t](m[t], h[t]) for t in dst_types}
+            return {t: self.update[t](torch.cat([m[t], h[t]], dim=-1)) for t in dst_types}
+
+    def _fast_weights(self) -> fast.propagation.Weights:
+        """The fused step's view of the message and GRU parameters (with the stacked projections)."""
+        weights: fast.propagation.Weights = {t: {} for t in self.node_types}
         for t, lin in self.message.items():
             weights[t].update(w_msg=lin[0].weight, b_msg=lin[0].bias)
         for t, c in self.update.items():
             weights[t].update(w_ih=c.weight_ih, b_ih=c.bias_ih, w_hh=c.weight_hh, b_hh=c.bias_hh)
-        kernels.add_projections(weights)
-        for step in range(self.steps):
-            dst_types = self.updated[step]
-            plan = self._plan(gb, dst_types)
-            if plan["step"] is not None:
-                h = kernels.propagation_step(plan["step"], h, weights, self.d)
-                continue
-            # No edge into the updated types at this step: the GRUs see zero messages.
-            new = {}
-            for t in dst_types:
-                w = weights[t]
-                with propagation_autocast():  # bf16 under train.precision=bfloat16, like the step
-                    gi = nn.functional.linear(torch.zeros_like(h[t]), w["w_ih"]).float()
-                    gh = nn.functional.linear(h[t], w["w_hh"]).float()
-                new[t] = kernels.gru_gates_reference(gi, gh, h[t], w["b_ih"], w["b_hh"])
-            h = new
-        return h
+        return fast.propagation.add_projections(weights)
 
     def _message_block(self, h: dict[str, Tensor], t: str) -> Tensor:
         """Messages of every outgoing edge type of source type ``t``, one row per (node, edge type):
         ``(N_t · |out_edges(t)|, d)``."""
-        if self.fused:
+        if self.linear_messages:
             return self.message[t](h[t]).reshape(-1, self.d)
         msgs = [self.message[_key(et)](h[t]) for et in self.out_edges[t]]
         return torch.stack(msgs, dim=1).reshape(-1, self.d)
@@ -293,7 +292,9 @@ class GraphNetwork(nn.Module):
                 )
                 out[d] = out[d] + red
             return out
-        return self._sum_messages(blocks, dst_types, plan, h)
+        if self.aggregation in ("mean", "sum"):  # the plan's edge weights are 1 / in-degree or 1
+            return self._sum_messages(blocks, dst_types, plan, h)
+        raise ValueError(f"GraphNetwork: no aggregation {self.aggregation!r}")
 
     def _sum_messages(
         self, blocks: dict[str, Tensor], dst_types: tuple[str, ...], plan: dict, h: dict[str, Tensor]
@@ -463,7 +464,8 @@ class NerveNet(Policy):
     def _values(self, gb, x, h, obs, resolved) -> list[Tensor | None]:
         if self.cfg.value == "mlp":
             return [
-                None if task is None else self.value_mlps[task](o).squeeze(-1).float() for o, (task, _) in zip(obs, resolved)
+                None if task is None else self.value_mlps[task](o).squeeze(-1).float()
+                for o, (task, _) in zip(obs, resolved)
             ]
         hv = h if self.value_net is None else self.value_net(gb, x)
         return gb.split_graphs(self.value_readout(gb, hv).float())

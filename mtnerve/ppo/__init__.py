@@ -4,11 +4,9 @@ from mtnerve.ppo.buffer import RolloutBuffer, TaskBatch
 from mtnerve.ppo.gae import compute_gae
 from mtnerve.ppo.normalizer import ObsNormalizer, RewardScaler, RunningMeanStd
 from mtnerve.ppo.ppo import NonFiniteError, PPOUpdater, explained_variance, ppo_loss
-from mtnerve.ppo.rollout import EnvStepper, Episode, TaskEnvs, collect_rollout
+from mtnerve.ppo.rollout import collect_rollout
 
 __all__ = [
-    "EnvStepper",
-    "Episode",
     "NonFiniteError",
     "ObsNormalizer",
     "PPOUpdater",
@@ -16,7 +14,6 @@ __all__ = [
     "RolloutBuffer",
     "RunningMeanStd",
     "TaskBatch",
-    "TaskEnvs",
     "collect_rollout",
     "compute_gae",
     "explained_variance",

@@ -14,7 +14,7 @@ entry of one environment.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 
 import torch
 from torch import Tensor
@@ -38,6 +38,19 @@ class RunningMeanStd:
         m2 = self.var * self.count + batch_var * batch_count + delta.pow(2) * self.count * batch_count / total
         self.mean, self.var, self.count = new_mean, m2 / total, total
 
+    def update_from_sums(self, sums: Tensor) -> None:
+        """Fold in a batch given as ``sums`` ``(3, *shape)``: count, Σx and Σx² of each statistic; a
+        statistic with count 0 keeps its value."""
+        count, s1, s2 = sums
+        seen = count > 0
+        if not seen.any():
+            return
+        safe = count.clamp(min=1.0)
+        mean = s1 / safe
+        var = (s2 / safe - mean.pow(2)).clamp(min=0.0)
+        # Statistics with no sample in this batch keep their values: give them zero weight.
+        self.update_from_moments(torch.where(seen, mean, self.mean), torch.where(seen, var, self.var), count)
+
     def state_dict(self) -> dict[str, Tensor]:
         return {"mean": self.mean.clone(), "var": self.var.clone(), "count": self.count.clone()}
 
@@ -45,8 +58,28 @@ class RunningMeanStd:
         for key in ("mean", "var", "count"):
             value = state[key].to(torch.float64)
             if value.shape != getattr(self, key).shape:
-                raise ValueError(f"normalizer {key} has shape {tuple(value.shape)}, expected {tuple(getattr(self, key).shape)}")
+                raise ValueError(
+                    f"normalizer {key} has shape {tuple(value.shape)}, expected {tuple(getattr(self, key).shape)}"
+                )
             setattr(self, key, value.clone())
+
+
+class Tally:
+    """A data-parallel rank's observations of one rollout, as sums: during the rollout each rank
+    normalises with the statistics at its start plus its own observations, and at its end every
+    rank's statistics become those at its start plus *every* rank's (Chan et al.'s merge of one batch
+    of all the rollout's data, the same result as the one process's per-step updates)."""
+
+    def __init__(self, rms: RunningMeanStd) -> None:
+        self.start = rms.state_dict()
+        self.sums = torch.zeros(3, *rms.mean.shape, dtype=torch.float64)
+
+    def add(self, sums: Tensor) -> None:
+        self.sums += sums
+
+    def merge_into(self, rms: RunningMeanStd, sum_over_ranks: Callable[[Tensor], Tensor]) -> None:
+        rms.load_state_dict(self.start)
+        rms.update_from_sums(sum_over_ranks(self.sums))
 
 
 def stat_keys() -> list[tuple[str, str]]:
@@ -72,6 +105,7 @@ class ObsNormalizer:
             k += len(names)
         self._index: dict[Morphology, Tensor] = {}
         self._scale_cache: tuple[Tensor, Tensor] | None = None
+        self.tally: Tally | None = None
 
     def stat_index(self, body: Morphology) -> Tensor:
         """``(obs_dim,)``: which statistic each flat observation entry of ``body`` uses."""
@@ -83,28 +117,37 @@ class ObsNormalizer:
             self._index[body] = idx
         return self._index[body]
 
-    def update(self, obs: Sequence[Tensor], bodies: Sequence[Morphology]) -> None:
-        """Fold a batch of raw observations (one ``(k_i, obs_dim_i)`` group per body) into the statistics."""
-        n = len(self.keys)
-        count = torch.zeros(n, dtype=torch.float64)
-        s1 = torch.zeros(n, dtype=torch.float64)
-        s2 = torch.zeros(n, dtype=torch.float64)
+    def batch_sums(self, obs: Sequence[Tensor], bodies: Sequence[Morphology]) -> Tensor:
+        """``(3, stats)`` float64: count, Σx and Σx² of every statistic over a batch of raw
+        observations (one ``(k_i, obs_dim_i)`` group per body)."""
+        sums = torch.zeros(3, len(self.keys), dtype=torch.float64)
+        count, s1, s2 = sums
         for x, body in zip(obs, bodies):
             x = x.to(torch.float64)
             idx = self.stat_index(body)
             count.index_add_(0, idx, torch.full((idx.numel(),), float(x.shape[0]), dtype=torch.float64))
             s1.index_add_(0, idx, x.sum(0))
             s2.index_add_(0, idx, x.pow(2).sum(0))
-        seen = count > 0
-        if not seen.any():
-            return
-        safe = count.clamp(min=1.0)
-        mean = s1 / safe
-        var = (s2 / safe - mean.pow(2)).clamp(min=0.0)
-        # Statistics with no sample in this batch keep their values: give them zero weight.
-        self.rms.update_from_moments(
-            torch.where(seen, mean, self.rms.mean), torch.where(seen, var, self.rms.var), count
-        )
+        return sums
+
+    def update(self, obs: Sequence[Tensor], bodies: Sequence[Morphology]) -> None:
+        """Fold a batch of raw observations (one ``(k_i, obs_dim_i)`` group per body) into the statistics
+        (and into the open tally, see :meth:`open_tally`)."""
+        sums = self.batch_sums(obs, bodies)
+        if self.tally is not None:
+            self.tally.add(sums)
+        self.rms.update_from_sums(sums)
+        self._scale_cache = None
+
+    def open_tally(self) -> None:
+        """Start tallying this process's observations (a data-parallel rank, at a rollout's start)."""
+        self.tally = Tally(self.rms)
+
+    def merge_tally(self, sum_over_ranks: Callable[[Tensor], Tensor]) -> None:
+        """The statistics at :meth:`open_tally` updated with every rank's tallied observations as one
+        batch, the same on every rank (``sum_over_ranks``: a tensor summed over the ranks)."""
+        self.tally.merge_into(self.rms, sum_over_ranks)
+        self.tally = None
         self._scale_cache = None
 
     def _mean_inv_std(self) -> tuple[Tensor, Tensor]:
@@ -143,6 +186,7 @@ class RewardScaler:
         self.gamma, self.clip, self.epsilon = gamma, clip, epsilon
         self.rms = RunningMeanStd((num_tasks,))
         self.returns = torch.zeros(num_tasks * envs_per_task, dtype=torch.float64)
+        self.tally: Tally | None = None
 
     def __call__(self, reward: Tensor, done: Tensor, update: bool = True) -> Tensor:
         """reward, done: ``(num_envs,)`` of one control step → scaled rewards ``(num_envs,)`` float32."""
@@ -150,9 +194,21 @@ class RewardScaler:
         if update:
             per_task = self.returns.view(self.num_tasks, self.envs_per_task)
             self.rms.update_from_moments(per_task.mean(1), per_task.var(1, unbiased=False), self.envs_per_task)
+            if self.tally is not None:
+                self.tally.add(torch.stack([torch.full((self.num_tasks,), float(self.envs_per_task), dtype=torch.float64),
+                                            per_task.sum(1), per_task.pow(2).sum(1)]))  # fmt: skip
         self.returns = torch.where(done, torch.zeros_like(self.returns), self.returns)
         std = (self.rms.var + self.epsilon).sqrt().repeat_interleave(self.envs_per_task)
         return (reward.to(torch.float64) / std).clamp(-self.clip, self.clip).to(torch.float32)
+
+    def open_tally(self) -> None:
+        """As :meth:`ObsNormalizer.open_tally`, for each task's discounted returns."""
+        self.tally = Tally(self.rms)
+
+    def merge_tally(self, sum_over_ranks: Callable[[Tensor], Tensor]) -> None:
+        """As :meth:`ObsNormalizer.merge_tally`."""
+        self.tally.merge_into(self.rms, sum_over_ranks)
+        self.tally = None
 
     def state_dict(self) -> dict:
         return {**self.rms.state_dict(), "returns": self.returns.clone()}

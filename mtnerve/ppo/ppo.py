@@ -11,7 +11,9 @@ of samples of every body when the bodies have equal sample counts, see :func:`mi
 
 Each mean is taken per body and the bodies' means are averaged with equal weight
 (``task_weighting="task"``, the same as averaging per-task gradients as NerveNet does), or taken
-over all samples (``"sample"``). Gradients are clipped by global norm; Adam with eps 1e-5.
+over all samples (``"sample"``). Gradients are clipped by global norm; Adam with eps 1e-5. The
+ranks of a data-parallel run compute this update together, each on its share of every minibatch
+(:mod:`mtnerve.ppo.data_parallel`).
 """
 
 from __future__ import annotations
@@ -22,10 +24,12 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
+from mtnerve import fast
 from mtnerve.config import PPOConfig
-from mtnerve.models import kernels
+from mtnerve.distributed import SINGLE, Comm
 from mtnerve.models.base import Policy, gaussian_entropy, gaussian_log_prob
 from mtnerve.ppo.buffer import TaskBatch
+from mtnerve.ppo.data_parallel import PART_NAMES, Shard, all_reduce_gradients, loss_config
 
 
 class NonFiniteError(RuntimeError):
@@ -45,7 +49,7 @@ class Minibatch:
     returns: list[Tensor]
 
 
-def minibatch_indices(sizes: list[int], minibatch_size: int) -> list[Tensor]:
+def minibatch_indices(sizes: list[int], minibatch_size: int, generator: torch.Generator | None = None) -> list[Tensor]:
     """One epoch's minibatches as indices into the concatenation of the tasks' samples; every sample once.
 
     Stratified when every task has the same number of samples ``N`` and ``minibatch_size`` is a
@@ -53,13 +57,14 @@ def minibatch_indices(sizes: list[int], minibatch_size: int) -> list[Tensor]:
     every task (a random partition of each task's samples; the last minibatch of an epoch takes the
     remainder, again the same count per task). That is NerveNet's estimator — per task a gradient on
     a minibatch of ``k``, averaged (``task_weighting="task"``) — and every minibatch has the same
-    group sizes, hence the same cached graph structure. Otherwise a random mix of all samples."""
+    group sizes, hence the same cached graph structure. Otherwise a random mix of all samples.
+    Drawn from ``generator`` (by default torch's global one)."""
     T, total = len(sizes), sum(sizes)
     if T > 1 and len(set(sizes)) == 1 and minibatch_size % T == 0:
         n, k = sizes[0], minibatch_size // T
-        perms = torch.stack([torch.randperm(n) + i * n for i in range(T)])  # (T, n)
+        perms = torch.stack([torch.randperm(n, generator=generator) + i * n for i in range(T)])  # (T, n)
         return [perms[:, s : s + k].reshape(-1) for s in range(0, n, k)]
-    perm = torch.randperm(total)
+    perm = torch.randperm(total, generator=generator)
     return list(perm.split(minibatch_size))
 
 
@@ -81,47 +86,53 @@ def make_minibatch(batches: list[TaskBatch], idx: Tensor, offsets: Tensor) -> Mi
     return mb
 
 
-def ppo_loss(policy: Policy, mb: Minibatch, cfg: PPOConfig, fused: bool = True) -> tuple[Tensor, dict[str, Tensor]]:
-    """The total loss of one minibatch and its parts (detached), per the module docstring.
+def group_weights(sizes: list[int], weighting: str) -> list[float]:
+    """The sample weight of each group of a minibatch of groups of ``sizes`` samples: ``1 / (G k_g)``
+    (``"task"``: every body's mean counts equally) or ``1 / B`` (``"sample"``)."""
+    if weighting == "task":
+        return [1.0 / (len(sizes) * k) for k in sizes]
+    return [1.0 / sum(sizes)] * len(sizes)
 
-    After the policy's forward, the loss and its gradient are one C++ call each way where the fused
-    kernels are in use (:func:`mtnerve.models.kernels.ppo_loss_fused`; ``fused=False`` skips it):
-    in PyTorch ops it is about 220 small ops and 70 autograd nodes per minibatch, forward and
-    backward, a fixed cost of every minibatch.
-    Otherwise PyTorch ops: only the log densities are computed group by group (the bodies have
-    different action sizes); everything after runs once on the minibatch's concatenated samples,
-    each part a weighted sum with per-sample weights ``1 / (groups · k_g)``
-    (``task_weighting="task"``) or ``1 / B`` (``"sample"``). Both compute the same function
-    (``tests/test_ppo.py``)."""
+
+def ppo_loss(
+    policy: Policy, mb: Minibatch, cfg: PPOConfig, fused: bool = True, weights: list[float] | None = None
+) -> tuple[Tensor, dict[str, Tensor]]:
+    """The total loss of one minibatch and its parts (detached), per the module docstring.
+    ``weights``: the per-group sample weights, by default :func:`group_weights` of the minibatch's
+    groups (a data-parallel rank passes those of the global minibatch, its loss a share of that one's).
+
+    In PyTorch ops (the reference): only the log densities are computed group by group (the bodies
+    have different action sizes); everything after runs once on the minibatch's concatenated samples,
+    each part a weighted sum with per-sample weights ``1 / (groups · k_g)`` (``task_weighting="task"``)
+    or ``1 / B`` (``"sample"``). Where the fast backend takes the inputs (and ``fused``), the same
+    function after the policy's forward is one C++ call each way (:func:`mtnerve.fast.ppo.ppo_loss`;
+    in PyTorch ops it is about 220 small ops and 70 autograd nodes per minibatch, a fixed cost;
+    ``tests/test_ppo.py`` holds the two equal)."""
     out = policy(mb.obs, mb.tasks, with_value=True)
     sizes = [a.numel() for a in mb.advantages]
-    if cfg.task_weighting == "task":
-        weights = [1.0 / (len(sizes) * k) for k in sizes]
-    else:
-        weights = [1.0 / sum(sizes)] * len(sizes)
-    if fused and all(v is not None for v in out.value):
-        res = kernels.ppo_loss_fused(
-            out.mean, out.log_std, out.value, mb.actions, torch.cat(mb.logprobs), torch.cat(mb.advantages),
-            torch.cat(mb.returns), torch.cat(mb.values), weights, cfg.clip_coef, cfg.vf_coef, cfg.ent_coef,
-            cfg.clip_value_loss, cfg.norm_adv,
-        )  # fmt: skip
-        if res is not None:
-            return res
-    adv = torch.cat(mb.advantages)
+    if weights is None:
+        weights = group_weights(sizes, cfg.task_weighting)
+    old_logp, advantages, returns, old_values = (
+        torch.cat(x) for x in (mb.logprobs, mb.advantages, mb.returns, mb.values)
+    )
+    per_sample = (old_logp, advantages, returns, old_values)
+    if fused and fast.ppo.loss_supports(*out.mean, *out.log_std, *out.value, *mb.actions, *per_sample):
+        return fast.ppo.ppo_loss(out.mean, out.log_std, out.value, mb.actions, *per_sample, weights, cfg.clip_coef,
+                                 cfg.vf_coef, cfg.ent_coef, cfg.clip_value_loss, cfg.norm_adv)  # fmt: skip
+    adv = advantages
     if cfg.norm_adv and adv.numel() > 1:
         adv = (adv - adv.mean()) / (adv.std() + 1e-8)
     newlogp = torch.cat([gaussian_log_prob(m, s, a) for m, s, a in zip(out.mean, out.log_std, mb.actions)])
-    group_w = torch.tensor(weights)
-    counts = torch.tensor(sizes)
+    group_w = torch.tensor(weights, device=adv.device)
+    counts = torch.tensor(sizes, device=adv.device)
     w = group_w.repeat_interleave(counts)  # (B,): the per-sample weight of every mean
 
-    logratio = newlogp - torch.cat(mb.logprobs)
+    logratio = newlogp - old_logp
     ratio = logratio.exp()
     pg_loss = torch.dot(w, torch.max(-adv * ratio, -adv * ratio.clamp(1 - cfg.clip_coef, 1 + cfg.clip_coef)))
-    v, returns = torch.cat(out.value), torch.cat(mb.returns)
+    v = torch.cat(out.value)
     if cfg.clip_value_loss:
-        old = torch.cat(mb.values)
-        v_clipped = old + (v - old).clamp(-cfg.clip_coef, cfg.clip_coef)
+        v_clipped = old_values + (v - old_values).clamp(-cfg.clip_coef, cfg.clip_coef)
         v_loss = torch.dot(w, 0.5 * torch.max((v - returns).pow(2), (v_clipped - returns).pow(2)))
     else:
         v_loss = torch.dot(w, 0.5 * (v - returns).pow(2))
@@ -160,8 +171,12 @@ def make_adam(params, lr: float, eps: float) -> torch.optim.Adam:
 class PPOUpdater:
     """Owns the optimiser and the learning-rate schedule of one run."""
 
-    def __init__(self, policy: Policy, cfg: PPOConfig) -> None:
+    def __init__(self, policy: Policy, cfg: PPOConfig, comm: Comm = SINGLE, envs: int = 0) -> None:
+        """``comm``, ``envs``: a data-parallel run's ranks, and this rank's envs per task (its rollout's
+        columns); every rank then computes the update of one process holding all the envs
+        (:mod:`mtnerve.ppo.data_parallel`)."""
         self.policy, self.cfg = policy, cfg
+        self.comm, self.envs = comm, envs
         # The parameters, listed once: walking the module tree for them took about 0.3 ms per minibatch.
         self.named_params = list(policy.named_parameters())
         self.params = [p for _, p in self.named_params]
@@ -189,8 +204,12 @@ class PPOUpdater:
 
     # ------------------------------------------------------------------ update
     def update(self, batches: list[TaskBatch]) -> dict[str, float]:
+        """One iteration's epochs of minibatch steps on ``batches`` (per task ``(N_i, ...)``; a rank's
+        own samples in a data-parallel run); the mean loss parts, explained variance, last gradient norm."""
         cfg = self.cfg
-        sizes = torch.tensor([b.obs.shape[0] for b in batches])
+        shard = Shard(self.comm, batches, self.envs) if self.comm.world > 1 else None
+        generator = shard.generator() if shard is not None else None
+        sizes = torch.tensor(shard.global_sizes if shard is not None else [b.obs.shape[0] for b in batches])
         offsets = torch.cat([torch.zeros(1, dtype=torch.long), sizes.cumsum(0)])
         sums: dict[str, float] = {}
         steps = 0
@@ -199,16 +218,11 @@ class PPOUpdater:
         for _ in range(cfg.epochs):
             epochs_run += 1
             epoch_kl, epoch_mbs = 0.0, 0
-            for idx in minibatch_indices(sizes.tolist(), cfg.minibatch_size):
-                mb = make_minibatch(batches, idx, offsets)
-                loss, parts = ppo_loss(self.policy, mb, cfg, fused=self.fused_loss)
-                if not torch.isfinite(loss):
-                    raise NonFiniteError(
-                        f"PPO loss is {loss.item()} (policy {parts['policy_loss'].item()}, value {parts['value_loss'].item()}); "
-                        "stopping before the weights change"
-                    )
-                self.optimizer.zero_grad(set_to_none=True)
-                loss.backward()
+            for idx in minibatch_indices(sizes.tolist(), cfg.minibatch_size, generator):
+                if shard is None:
+                    parts = self._minibatch_gradient(make_minibatch(batches, idx, offsets))
+                else:
+                    parts = self._shard_gradient(batches, shard, idx)
                 grad_norm = self._clip_and_step()
                 for k, v in parts.items():
                     sums[k] = sums.get(k, 0.0) + float(v)
@@ -221,24 +235,67 @@ class PPOUpdater:
             if not torch.isfinite(p).all():
                 raise NonFiniteError(f"parameter {name} is no longer finite after the update")
 
+        if shard is not None:
+            shard.finish(generator)
         stats = {k: v / steps for k, v in sums.items()}
         self._adapt_lr(stats["approx_kl"])
-        values = torch.cat([b.values for b in batches])
-        returns = torch.cat([b.returns for b in batches])
+        values = torch.cat([b.values for b in batches]) if shard is None else shard.values
+        returns = torch.cat([b.returns for b in batches]) if shard is None else shard.returns
         stats["explained_variance"] = explained_variance(values, returns)
         stats["grad_norm"] = float(grad_norm)
         stats["epochs"] = epochs_run
         stats["lr"] = self.optimizer.param_groups[0]["lr"]
         return stats
 
+    def _minibatch_gradient(self, mb: Minibatch) -> dict[str, Tensor]:
+        """The loss's gradient on ``mb`` into the parameters' ``.grad``; the loss parts. A non-finite
+        loss raises :class:`NonFiniteError` before the weights change."""
+        loss, parts = ppo_loss(self.policy, mb, self.cfg, fused=self.fused_loss)
+        if not torch.isfinite(loss):
+            raise NonFiniteError(
+                f"PPO loss is {loss.item()} (policy {parts['policy_loss'].item()}, value {parts['value_loss'].item()}); "
+                "stopping before the weights change"
+            )
+        self.optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        return parts
+
+    def _shard_gradient(self, batches: list[TaskBatch], shard: Shard, idx: Tensor) -> dict[str, float]:
+        """A data-parallel rank's :meth:`_minibatch_gradient`: its share of global minibatch ``idx``,
+        the gradients and parts summed over the ranks (the same on every rank afterwards, so every
+        rank stops together on a non-finite loss)."""
+        local = shard.local_rows(idx, self.cfg)
+        self.optimizer.zero_grad(set_to_none=True)
+        if local.tasks:
+            weight_of = dict(
+                zip(local.group_sizes, group_weights(list(local.group_sizes.values()), self.cfg.task_weighting))
+            )
+            mb = Minibatch(local.tasks, [], [], [], [], local.advantages, [])
+            for i, rows in zip(local.tasks, local.rows):
+                b = batches[i]
+                mb.obs.append(b.obs[rows]), mb.actions.append(b.actions[rows]), mb.logprobs.append(b.logprobs[rows])
+                mb.values.append(b.values[rows]), mb.returns.append(b.returns[rows])
+            weights = [weight_of[i] for i in local.tasks]
+            loss, parts = ppo_loss(self.policy, mb, loss_config(self.cfg), fused=self.fused_loss, weights=weights)
+            loss.backward()
+        else:  # a rank may hold none of a small minibatch's samples: it adds zeros
+            loss, parts = torch.zeros(()), {k: torch.zeros(()) for k in PART_NAMES}
+        total, parts = all_reduce_gradients(self.params, self.comm, loss, parts, local.samples / local.total)
+        if not math.isfinite(total):
+            raise NonFiniteError(
+                f"PPO loss is {total} (policy {parts['policy_loss']}, value {parts['value_loss']}); stopping before the weights change"
+            )
+        return parts
+
     def _clip_and_step(self) -> float:
         """Clip the gradients to ``max_grad_norm`` by their global norm and take the Adam step; the
-        norm before clipping. One C++ call where it applies (:func:`mtnerve.models.kernels.clip_adam_step`,
+        norm before clipping. One C++ call where it applies (:func:`mtnerve.fast.ppo.clip_adam_step`,
         the same arithmetic; the two PyTorch calls are mostly per-tensor overhead), else
         ``clip_grad_norm_`` and ``optimizer.step()``. A non-finite norm raises
         :class:`NonFiniteError` before the weights change."""
-        norm = kernels.clip_adam_step(self.optimizer, self.cfg.max_grad_norm) if self.fused_step else None
-        if norm is None:
+        if self.fused_step and fast.ppo.clip_adam_supports(self.optimizer):
+            norm = fast.ppo.clip_adam_step(self.optimizer, self.cfg.max_grad_norm)
+        else:
             norm = float(torch.nn.utils.clip_grad_norm_(self.params, self.cfg.max_grad_norm))
             if math.isfinite(norm):
                 self.optimizer.step()

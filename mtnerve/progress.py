@@ -1,0 +1,74 @@
+"""What a training run shows a person: the progress bar's figures and the per-body summary at the end.
+
+The return is a poor sign of progress early in a run: it counts 1 per step alive, so a four-legged body
+that stands still for 1000 steps earns about 1000, and its first learned gait (a lunge that falls after
+about 100 steps) returns less while it goes further. The bar therefore shows the metres each body's
+torso travelled per episode, which rises for every body as it learns to move; the summary gives both,
+from the first iteration to the last, with the episode length.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+from typing import Any
+
+
+def bar_names(names: list[str], width: int = 6) -> dict[str, str]:
+    """Each body's label in the progress bar: its first ``width`` characters, or the whole name for
+    every body where two of those prefixes would be the same (a dict keyed by label would drop one)."""
+    short = [name[:width] for name in names]
+    if len(set(short)) < len(short):
+        short = list(names)
+    return dict(zip(names, short))
+
+
+def bar_text(row: dict[str, Any], names: list[str]) -> str:
+    """The progress bar's postfix for one metrics row: the metres per episode of each body that has
+    finished an episode, e.g. ``metres per episode: Hopper 0.21, Wolf 1.30`` (tqdm shows the speed)."""
+    short = bar_names(names)
+    metres = [f"{short[n]} {row[f'distance/{n}']:.2f}" for n in names if _number(row.get(f"distance/{n}"))]
+    return "metres per episode: " + ", ".join(metres) if metres else "metres per episode: no episode finished yet"
+
+
+def summary(rows: list[dict[str, Any]], names: list[str], window: int) -> str:
+    """A table of each body's return, metres per episode and episode length, first iteration → last,
+    each the mean of the last ``window`` finished episodes at that iteration (``metrics.jsonl`` rows)."""
+
+    def first_and_last(key: str, fmt: str) -> str:
+        values = [r[key] for r in rows if _number(r.get(key))]
+        return f"{values[0]:{fmt}} → {values[-1]:{fmt}}" if values else "no episode"
+
+    header = ("body", "return", "metres per episode", "episode length")
+    table = [header] + [
+        (n, first_and_last(f"return/{n}", ".0f"), first_and_last(f"distance/{n}", ".2f"),
+         first_and_last(f"length/{n}", ".0f"))
+        for n in names
+    ]  # fmt: skip
+    widths = [max(len(line[i]) for line in table) for i in range(len(header))]
+    steps = rows[-1].get("global_step") if rows else 0
+    lines = [f"Per body at {steps} env steps, from the first iteration with a finished episode to the last "
+             f"(each the mean of the last {window} episodes):"]  # fmt: skip
+    lines += ["  " + "  ".join(cell.ljust(w) for cell, w in zip(line, widths)).rstrip() for line in table]
+    lines.append("  The return counts 1 per step alive: a body that learns to walk may return less at first, as it")
+    lines.append("  falls sooner while it goes further. The metres say whether it moves.")
+    return "\n".join(lines)
+
+
+def summary_from_metrics(path: str | Path, names: list[str], window: int) -> str:
+    """:func:`summary` of a run's ``metrics.jsonl`` (every iteration of every session of the run)."""
+    rows = []
+    for line in Path(path).read_text().splitlines():
+        try:
+            rows.append(json.loads(line))
+        except json.JSONDecodeError:
+            continue  # a line torn by a kill
+    return summary(rows, names, window)
+
+
+def _number(x: Any) -> bool:
+    return isinstance(x, (int, float)) and math.isfinite(x)
+
+
+__all__ = ["bar_names", "bar_text", "summary", "summary_from_metrics"]

@@ -1,0 +1,52 @@
+"""What a run shows a person (mtnerve/progress.py): the bar's metres per episode and the end-of-run table."""
+
+import json
+
+from mtnerve.progress import bar_names, bar_text, summary, summary_from_metrics
+
+WALKERS = ["HalfHumanoid", "Hopper", "Horse", "Ostrich", "Wolf"]
+
+
+def _row(step, ret, dist, length, names=("Hopper", "Wolf")):
+    row = {"global_step": step}
+    for n, r, d, steps in zip(names, ret, dist, length):
+        row.update({f"return/{n}": r, f"distance/{n}": d, f"length/{n}": steps})
+    return row
+
+
+def test_progress_bar_labels_stay_distinct():
+    """Six-character labels, unless two bodies' labels would be the same: then the full names."""
+    assert list(bar_names(WALKERS).values()) == ["HalfHu", "Hopper", "Horse", "Ostric", "Wolf"]
+    mine = ["Hopper", "my_robot_a", "my_robot_b"]
+    assert list(bar_names(mine).values()) == mine
+
+
+def test_the_bar_shows_labelled_metres_per_episode_for_bodies_with_a_finished_episode():
+    row = _row(256, [40.0, None], [0.213, None], [33.0, None])
+    assert bar_text(row, ["Hopper", "Wolf"]) == "metres per episode: Hopper 0.21"
+    row = _row(256, [None, None], [None, None], [None, None])
+    assert bar_text(row, ["Hopper", "Wolf"]) == "metres per episode: no episode finished yet"
+
+
+def test_the_summary_gives_each_body_first_and_last_return_metres_and_length():
+    """A Wolf whose return falls while its metres rise (the alive bonus) shows both, with the reason."""
+    rows = [
+        _row(128, [20.0, None], [0.03, None], [20.0, None]),
+        _row(256, [25.0, 320.0], [0.05, 0.4], [21.0, 900.0]),
+        _row(384, [980.0, 206.0], [0.2, 1.3], [1000.0, 150.0]),
+    ]
+    text = summary(rows, ["Hopper", "Wolf"], window=10)
+    lines = text.splitlines()
+    assert "384 env steps" in lines[0] and "last 10 episodes" in lines[0]
+    assert lines[1].split() == ["body", "return", "metres", "per", "episode", "episode", "length"]
+    assert lines[2].split() == ["Hopper", "20", "→", "980", "0.03", "→", "0.20", "20", "→", "1000"]
+    assert lines[3].split() == ["Wolf", "320", "→", "206", "0.40", "→", "1.30", "900", "→", "150"]
+    assert "1 per step alive" in text
+
+
+def test_the_summary_reads_a_runs_metrics_file_and_skips_a_torn_line(tmp_path):
+    path = tmp_path / "metrics.jsonl"
+    rows = [_row(128, [1.0, 2.0], [0.1, 0.2], [10.0, 20.0]), _row(256, [3.0, 4.0], [0.3, 0.4], [30.0, 40.0])]
+    path.write_text("".join(json.dumps(r) + "\n" for r in rows) + '{"global_step": 3')
+    assert summary_from_metrics(path, ["Hopper", "Wolf"], 10) == summary(rows, ["Hopper", "Wolf"], 10)
+    assert "no episode" in summary([_row(128, [None], [None], [None], names=("Hopper",))], ["Hopper"], 10)

@@ -1,0 +1,133 @@
+"""Size transfer: MLPAA/MLPP built from a trained MLP, zero-shot evaluation of graph checkpoints on
+body sizes they never saw, and the transferred checkpoints' round trip through eval and --init-from."""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+from helpers import small_model
+
+import mtnerve
+from mtnerve.config import config_from_dict
+from mtnerve.evaluate import evaluate
+from mtnerve.inference import UnsupportedBodyError, init_from_checkpoint, load_policy
+from mtnerve.models import build_model
+from mtnerve.models.config import ModelConfig
+from mtnerve.train import train
+from mtnerve.transfer import action_keys, evaluate_random, obs_keys, transfer_checkpoint, transfer_mlp
+
+
+def body(name: str):
+    return gym.make(mtnerve.env_id(name), disable_env_checker=True).unwrapped.morphology
+
+
+def trained_like_mlp(src, seed: int = 0):
+    """An MLP policy for ``src`` with every weight random and of order one (a fresh one's output layer
+    is tiny, which would make equal actions an easy test)."""
+    torch.manual_seed(seed)
+    policy = build_model(ModelConfig(kind="mlp", mlp_layers=[16, 16]), [src])
+    with torch.no_grad():
+        for p in policy.parameters():
+            p.copy_(torch.randn_like(p) * 0.5)
+    return policy
+
+
+@pytest.mark.parametrize("target", ["Centipede-8", "Centipede-12", "CpCentipede-8"])
+def test_mlpaa_drives_the_source_joints_exactly_as_the_source_mlp(target):
+    """On a larger (or crippled) body whose old observation entries read as the source body's, the
+    MLPAA copy gives the source MLP's actions on every actuator the source has, whatever the new
+    entries hold, and the source's log stds there."""
+    src, dst = body("Centipede-6"), body(target)
+    policy = trained_like_mlp(src)
+    new = transfer_mlp(policy, 0, dst, "mlpaa")
+    rng = np.random.default_rng(1)
+    x_src = torch.from_numpy(rng.normal(size=(5, src.obs_dim)).astype(np.float32))
+    x_dst = torch.from_numpy(rng.normal(size=(5, dst.obs_dim)).astype(np.float32) * 3)
+    where = {k: i for i, k in enumerate(obs_keys(src))}
+    for j, k in enumerate(obs_keys(dst)):
+        if k in where:
+            x_dst[:, j] = x_src[:, where[k]]
+    with torch.no_grad():
+        a, b = policy([x_src], [0], with_value=False), new([x_dst], [0], with_value=False)
+    src_act = {name: i for i, (name, _) in enumerate(action_keys(src))}
+    pairs = [(src_act[name], j) for j, (name, _) in enumerate(action_keys(dst)) if name in src_act]
+    assert len(pairs) == (src.act_dim if target != "CpCentipede-8" else src.act_dim - 4)
+    i, j = map(list, zip(*pairs))
+    assert torch.allclose(a.mean[0][:, i], b.mean[0][:, j], atol=1e-6, rtol=0)
+    assert torch.equal(a.log_std[0][i], b.log_std[0][j])
+
+
+def test_a_new_actuator_takes_the_mean_of_its_joint_types_source_rows():
+    src, dst = body("Centipede-6"), body("Centipede-8")
+    policy = trained_like_mlp(src, seed=2)
+    for method in ("mlpaa", "mlpp"):
+        new = transfer_mlp(policy, 0, dst, method)
+        out_src, out_dst = policy.pi[0][-1], new.pi[0][-1]
+        stems = [s for _, s in action_keys(src)]
+        for j, (name, stem) in enumerate(action_keys(dst)):
+            if name.endswith("_3"):  # torso 3 is new: its hips, ankles and body joints
+                rows = [i for i, s in enumerate(stems) if s == stem]
+                assert torch.allclose(out_dst.weight[j], out_src.weight[rows].mean(0))
+                assert torch.allclose(new.log_std[0][j], policy.log_std[0][rows].mean())
+        hidden = [(a, b) for a, b in zip(policy.pi[0], new.pi[0]) if isinstance(a, torch.nn.Linear)][1:-1]
+        assert hidden and all(torch.equal(a.weight, b.weight) for a, b in hidden)
+    mlpp = transfer_mlp(policy, 0, dst, "mlpp", seed=5)
+    first = mlpp.pi[0][0].weight
+    assert first.shape == (16, dst.obs_dim) and not torch.equal(first[:, :5], policy.pi[0][0].weight[:, :5])
+
+
+def test_mlp_transfer_refuses_a_model_of_another_kind():
+    src = body("Snake-3")
+    graph = build_model(ModelConfig(**small_model("nervenet")), [src])
+    with pytest.raises(ValueError, match="transfers a model of kind 'mlp'"):
+        transfer_mlp(graph, 0, body("Snake-4"), "mlpaa")
+
+
+def _tiny_run(tmp_path, kind: str, walker: str):
+    cfg = config_from_dict({
+        "model": small_model(kind), "env": {"walkers": [walker], "envs_per_walker": 1},
+        "ppo": {"steps_per_env": 16, "epochs": 1, "minibatch_size": 16},
+        "train": {"total_steps": 16, "checkpoint_every": 1, "progress": False, "seed": 0}, "wandb": {"mode": "disabled"},
+    })  # fmt: skip
+    run = tmp_path / f"{kind}-{walker}"
+    train(cfg, run)
+    return run
+
+
+def test_a_nervenet_checkpoint_drives_centipedes_and_snakes_it_never_saw(tmp_path):
+    """Trained (briefly) on Centipede-4 only, NerveNet runs zero-shot on Centipede-8, -20 and the
+    crippled CpCentipede-8; trained on Snake-3, on Snake-6."""
+    centipede, snake = _tiny_run(tmp_path, "nervenet", "Centipede-4"), _tiny_run(tmp_path, "nervenet", "Snake-3")
+    for run, target in [
+        (centipede, "Centipede-8"),
+        (centipede, "Centipede-20"),
+        (centipede, "CpCentipede-8"),
+        (snake, "Snake-6"),
+    ]:
+        r = evaluate(run, env_id=mtnerve.env_id(target), episodes=2, max_steps=15)
+        assert len(r.returns) == 2 and np.isfinite(r.returns).all() and all(n >= 1 for n in r.lengths)
+
+
+def test_a_transferred_mlp_checkpoint_evaluates_and_fine_tunes_on_the_new_body(tmp_path):
+    run = _tiny_run(tmp_path, "mlp", "Centipede-4")
+    with pytest.raises(UnsupportedBodyError, match="cannot drive body 'Centipede-6'"):
+        evaluate(run, env_id=mtnerve.env_id("Centipede-6"), episodes=1, max_steps=5)
+    out = tmp_path / "init-mlpaa"
+    transfer_checkpoint(run, "Centipede-6", "mlpaa", out)
+    loaded = load_policy(out)
+    assert [m.name for m in loaded.morphologies] == ["Centipede-6"] and loaded.model_kind == "mlp"
+    r = evaluate(loaded, env_id=mtnerve.env_id("Centipede-6"), episodes=1, max_steps=10)
+    assert np.isfinite(r.returns).all()
+    fresh = build_model(loaded.config.model, loaded.morphologies)
+    report = init_from_checkpoint(fresh, out)
+    assert report.skipped == [] and all(
+        torch.equal(a, b) for a, b in zip(fresh.state_dict().values(), loaded.policy.state_dict().values())
+    )
+
+
+def test_the_random_baseline_draws_uniform_actions_reproducibly():
+    a = evaluate_random(mtnerve.env_id("Snake-3"), episodes=2, seed=4, max_steps=30)
+    b = evaluate_random(mtnerve.env_id("Snake-3"), episodes=2, seed=4, max_steps=30)
+    assert a.returns == b.returns and a.lengths == [30, 30] and a.model == "random"

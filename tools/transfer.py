@@ -1,0 +1,334 @@
+#!/usr/bin/env python
+"""The size and disability transfer study (NerveNet §4.2, issue 20, docs/TRANSFER.md), one command:
+
+    python tools/transfer.py reproduce [--jobs 2] [--episodes 100]     # everything below, in order, resumable
+
+or step by step:
+
+    python tools/campaign.py run configs/campaigns/transfer.yaml --jobs 2           # sources + from-scratch runs
+    python tools/transfer.py prepare                                                # MLPP/MLPAA starting points
+    python tools/campaign.py run configs/campaigns/transfer_finetune.yaml --jobs 2  # fine-tuning runs
+    python tools/transfer.py zero-shot [--episodes 100]                             # the zero-shot table
+    python tools/transfer.py curves                                                 # fine-tuning curves + summary
+
+and the pieces on their own:
+
+    python tools/transfer.py xml Centipede-8 [--out FILE]          # a generated body's MJCF
+    python tools/transfer.py convert --checkpoint RUN --method mlpaa --body Centipede-8 --out DIR
+
+``zero-shot`` evaluates every method on every target (Centipede 8, 10, 12, 20, 40, CpCentipede 8, 10
+from the Centipede-6 runs; Snake 4, 5, 6 from the Snake-3 runs), ``--episodes`` deterministic episodes
+per cell (Random: uniform actions), and each source policy on its own body; each cell is appended to
+``<results>/zero_shot/cells.jsonl`` as it finishes, so a rerun continues where it stopped, and
+``table.md`` is rewritten in the paper's form beside the paper's figures.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(REPO))
+
+RESULTS = Path("results/transfer")
+FAMILIES = {  # source body, its run-name prefix, the zero-shot targets, the fine-tuning body and its prefix
+    "Centipede": ("Centipede-6", "c6", ["Centipede-8", "Centipede-10", "Centipede-12", "Centipede-20", "Centipede-40",
+                                        "CpCentipede-8", "CpCentipede-10"], "Centipede-8", "c8"),
+    "Snake": ("Snake-3", "s3", ["Snake-4", "Snake-5", "Snake-6"], "Snake-4", "s4"),
+}  # fmt: skip
+METHODS = ("random", "mlpaa", "mlpp", "treenet", "nervenet")
+LABELS = {
+    "random": "Random",
+    "mlpaa": "MLPAA",
+    "mlpp": "MLPP",
+    "treenet": "TreeNet",
+    "nervenet": "NerveNet",
+    "mlp": "MLP",
+}
+# The paper's zero-shot average reward over 100 episodes (its Table 1 / figure, quoted in issue 20).
+PAPER = {
+    ("Centipede-6", "Centipede-8"): (-45.8, 21.1, -191.4, 320.8, 1674.9),
+    ("Centipede-6", "Centipede-10"): (-44.3, -42.4, -193.2, 44.7, 940.5),
+    ("Centipede-6", "Centipede-20"): (-72.4, 10.0, -351.4, -233.6, 198.5),
+    ("Centipede-6", "CpCentipede-8"): (-25.4, 36.5, -141.9, 398.9, 523.6),
+    ("Snake-3", "Snake-4"): (3.86, -30.19, -12.36, -21.82, 325.48),
+    ("Snake-3", "Snake-6"): (7.6, 32.2, -19.67, -42.46, 282.43),
+}
+PAPER_PRETRAINED = {"Centipede-6": {"mlp": "2793.0 ± 1005.2", "nervenet": "2507.1 ± 738.4"}}
+
+
+# ---------------------------------------------------------------------- cells
+def cell_key(cell: dict) -> tuple:
+    return cell["source"], cell["target"], cell["method"], cell["episodes"]
+
+
+def read_cells(path: Path) -> list[dict]:
+    """The finished cells of ``cells.jsonl``; a line torn by a kill is skipped."""
+    if not path.is_file():
+        return []
+    out = []
+    for line in path.read_text().splitlines():
+        try:
+            out.append(json.loads(line))
+        except json.JSONDecodeError:
+            continue
+    return out
+
+
+def run_cell(results: Path, source: str, prefix: str, target: str, method: str, episodes: int) -> dict:
+    """Evaluate one method on one target body: ``episodes`` deterministic episodes from seeds 0…"""
+    from mtnerve.checkpoint import restore_policy
+    from mtnerve.envs import env_id
+    from mtnerve.evaluate import evaluate
+    from mtnerve.inference import LoadedPolicy, load_policy
+    from mtnerve.transfer import evaluate_random, transfer_state
+
+    gym_id = env_id(target)
+    if method == "random":
+        r, ckpt, step = evaluate_random(gym_id, episodes=episodes, seed=0), "", 0
+    else:
+        run = results / f"{prefix}-{'mlp' if method in ('mlp', 'mlpp', 'mlpaa') else method}"
+        if method in ("mlpp", "mlpaa"):
+            state = transfer_state(run, target, method)
+            policy, norm, cfg = restore_policy(state)
+            loaded = LoadedPolicy(policy, norm, cfg, path=f"{method} of {state['transfer']['source']}",
+                                  global_step=state["transfer"]["source_step"])  # fmt: skip
+        else:
+            loaded = load_policy(run)
+        r = evaluate(loaded, env_id=gym_id, episodes=episodes, seed=0)
+        ckpt, step = loaded.path, loaded.global_step
+    return {"source": source, "target": target, "method": method, "episodes": episodes,
+            "mean_return": r.mean_return, "std_return": r.std_return, "mean_distance": r.mean_distance,
+            "std_distance": r.std_distance, "mean_length": r.mean_length, "checkpoint": ckpt, "step": step}  # fmt: skip
+
+
+def zero_shot(results: Path, episodes: int, families: list[str]) -> Path:
+    """Every cell of the study not yet in ``cells.jsonl``, then the table; returns the table's path."""
+    import torch
+
+    torch.set_num_threads(1)  # one observation per forward: more threads only contend
+    out = results / "zero_shot"
+    out.mkdir(parents=True, exist_ok=True)
+    cells_path = out / "cells.jsonl"
+    done = {cell_key(c) for c in read_cells(cells_path)}
+    for family in families:
+        source, prefix, targets, _, _ = FAMILIES[family]
+        todo = [(source, m) for m in ("random", "mlp", "treenet", "nervenet")] + [
+            (t, m) for t in targets for m in METHODS
+        ]
+        for target, method in todo:
+            if (source, target, method, episodes) in done:
+                continue
+            cell = run_cell(results, source, prefix, target, method, episodes)
+            with open(cells_path, "a") as f:
+                f.write(json.dumps(cell) + "\n")
+            print(f"{source} -> {target} {LABELS[method]:9s} {cell['mean_return']:9.1f} ± {cell['std_return']:.1f}  "
+                  f"{cell['mean_distance']:.2f} m", flush=True)  # fmt: skip
+    return write_table(out, episodes)
+
+
+def _fmt(cell: dict | None) -> str:
+    if cell is None:
+        return "not yet run"
+    return f"{cell['mean_return']:.1f} ± {cell['std_return']:.1f} ({cell['mean_distance']:.2f} m)"
+
+
+def table_markdown(cells: list[dict], episodes: int) -> str:
+    """The zero-shot table in the paper's form (ours: mean ± std return and metres per episode; the
+    paper's figure in brackets) and the pretrained returns; missing cells read "not yet run"."""
+    got = {(c["source"], c["target"], c["method"]): c for c in cells if c["episodes"] == episodes}
+    lines = [f"Zero-shot: mean ± std return over {episodes} deterministic episodes (metres per episode); "
+             "[the paper's figure].", "",
+             "| task | " + " | ".join(LABELS[m] for m in METHODS) + " |", "|---|" + "---|" * len(METHODS)]  # fmt: skip
+    for source, _, targets, _, _ in FAMILIES.values():
+        for target in targets:
+            paper = PAPER.get((source, target))
+            row = [
+                f"{_fmt(got.get((source, target, m)))}" + (f" [{paper[i]}]" if paper else "")
+                for i, m in enumerate(METHODS)
+            ]
+            lines.append(f"| {source} → {target} | " + " | ".join(row) + " |")
+    lines += [
+        "",
+        "Pretrained, on the source body itself:",
+        "",
+        "| body | Random | MLP | TreeNet | NerveNet |",
+        "|---|---|---|---|---|",
+    ]
+    for source, *_ in FAMILIES.values():
+        paper = PAPER_PRETRAINED.get(source, {})
+        row = [
+            _fmt(got.get((source, source, m))) + (f" [{paper[m]}]" if m in paper else "")
+            for m in ("random", "mlp", "treenet", "nervenet")
+        ]
+        lines.append(f"| {source} | " + " | ".join(row) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def write_table(out: Path, episodes: int) -> Path:
+    path = out / "table.md"
+    path.write_text(table_markdown(read_cells(out / "cells.jsonl"), episodes))
+    print(f"wrote {path}")
+    return path
+
+
+# ---------------------------------------------------------------------- fine-tuning
+def finished(run: Path) -> bool:
+    return (run / "finished.json").is_file()
+
+
+def prepare(results: Path, force: bool = False) -> list[Path]:
+    """The MLPP and MLPAA starting points of the fine-tuning runs, from the finished source MLPs."""
+    from mtnerve.transfer import transfer_checkpoint
+
+    written = []
+    for source, prefix, _, body, ft_prefix in FAMILIES.values():
+        run = results / f"{prefix}-mlp"
+        if not finished(run) and not force:
+            raise SystemExit(f"{run} has not finished (no finished.json): run configs/campaigns/transfer.yaml first "
+                             "(--force converts its newest checkpoint anyway)")  # fmt: skip
+        for method in ("mlpp", "mlpaa"):
+            out = results / "init" / f"{ft_prefix}-{method}"
+            if (out / "checkpoints").is_dir() and not force:
+                continue
+            written.append(transfer_checkpoint(run, body, method, out))
+            print(f"{method}: {source} -> {body}: {written[-1]}")
+    return written
+
+
+def metrics(run: Path, body: str) -> list[tuple[int, float]]:
+    """``(global_step, return/<body>)`` rows of a run's metrics.jsonl."""
+    rows = []
+    path = run / "metrics.jsonl"
+    for line in path.read_text().splitlines() if path.is_file() else []:
+        try:
+            row = json.loads(line)
+        except json.JSONDecodeError:
+            continue
+        if row.get(f"return/{body}") is not None:
+            rows.append((int(row["global_step"]), float(row[f"return/{body}"])))
+    return rows
+
+
+def curves(results: Path, plot: bool = True) -> Path:
+    """Fine-tuning vs from scratch: for each fine-tuned run, the first step at which it reached the
+    from-scratch run's final return (mean of its last 10 logged returns), as a Markdown table, and the
+    curves (tools/plot_runs.py) as PNGs beside it."""
+    out = results / "finetune"
+    out.mkdir(parents=True, exist_ok=True)
+    lines = ["| body | run | final return (last 10 rows) | steps to the from-scratch final return | total steps |",
+             "|---|---|---|---|---|"]  # fmt: skip
+    for _, _, _, body, prefix in FAMILIES.values():
+        runs = [
+            results / f"{prefix}-{kind}"
+            for kind in ("ft-nervenet", "ft-mlpaa", "ft-mlpp", "scratch-nervenet", "scratch-mlp")
+        ]
+        for run in runs:
+            rows = metrics(run, body)
+            scratch = metrics(results / f"{prefix}-scratch-{'nervenet' if 'nervenet' in run.name else 'mlp'}", body)
+            if not rows:
+                lines.append(f"| {body} | {run.name} | not yet run | | |")
+                continue
+            final = sum(r for _, r in rows[-10:]) / len(rows[-10:])
+            reach = "—"
+            if scratch and "ft" in run.name:
+                goal = sum(r for _, r in scratch[-10:]) / len(scratch[-10:])
+                hit = next((s for s, r in rows if r >= goal), None)
+                reach = f"{hit} (goal {goal:.1f})" if hit is not None else f"not reached (goal {goal:.1f})"
+            lines.append(f"| {body} | {run.name} | {final:.1f} | {reach} | {rows[-1][0]} |")
+        existing = [str(r) for r in runs if (r / "metrics.jsonl").is_file()]
+        if plot and existing:
+            png = out / f"{prefix}.png"
+            subprocess.run(
+                [sys.executable, str(REPO / "tools" / "plot_runs.py"), *existing, "--out", str(png)], check=False
+            )
+    path = out / "summary.md"
+    path.write_text("\n".join(lines) + "\n")
+    print(f"wrote {path}")
+    return path
+
+
+def reproduce(results: Path, jobs: int, episodes: int) -> int:
+    """Both campaigns, the MLPP/MLPAA conversion between them, the zero-shot table and the curves."""
+    campaign = [sys.executable, str(REPO / "tools" / "campaign.py"), "run"]
+    for step in (["configs/campaigns/transfer.yaml"], None, ["configs/campaigns/transfer_finetune.yaml"]):
+        if step is None:
+            prepare(results)
+            continue
+        rc = subprocess.run([*campaign, *step, "--jobs", str(jobs)], cwd=REPO).returncode
+        if rc != 0:
+            print(f"tools/transfer.py: campaign {step[0]} stopped (exit {rc}); rerun to continue", file=sys.stderr)
+            return rc
+    zero_shot(results, episodes, list(FAMILIES))
+    curves(results)
+    return 0
+
+
+# ---------------------------------------------------------------------- command line
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="tools/transfer.py", description=__doc__.split("\n\n")[0])
+    sub = parser.add_subparsers(dest="command", required=True)
+    p = sub.add_parser("xml", help="print (or write) a generated body's MJCF")
+    p.add_argument("body", help="e.g. Centipede-8, CpCentipede-8, Snake-4")
+    p.add_argument("--out", type=Path)
+    p = sub.add_parser("convert", help="an MLP checkpoint -> an MLPP/MLPAA checkpoint of another body")
+    p.add_argument("--checkpoint", required=True, type=Path, help="a run dir or checkpoint of model.kind=mlp")
+    p.add_argument("--method", required=True, choices=("mlpp", "mlpaa"))
+    p.add_argument("--body", required=True, help="the target body, e.g. Centipede-8")
+    p.add_argument("--source-body", help="the checkpoint's task to start from (default: its first)")
+    p.add_argument("--seed", type=int, default=0, help="seed of MLPP's fresh input layer")
+    p.add_argument("--out", required=True, type=Path, help="run dir to write (checkpoints/ckpt_0000000.pt)")
+    for name, text in (("prepare", "write the MLPP/MLPAA starting points of the fine-tuning runs"),
+                       ("zero-shot", "evaluate every method on every target body"),
+                       ("curves", "fine-tuning vs from-scratch summary and plots"),
+                       ("reproduce", "the whole study: campaigns, prepare, zero-shot, curves")):  # fmt: skip
+        p = sub.add_parser(name, help=text)
+        p.add_argument("--results", type=Path, default=RESULTS, help=f"the campaigns' results_dir (default {RESULTS})")
+        if name in ("zero-shot", "reproduce"):
+            p.add_argument("--episodes", type=int, default=100, help="episodes per cell (default 100, as the paper)")
+        if name == "zero-shot":
+            p.add_argument("--family", choices=list(FAMILIES), action="append", help="only this family (repeatable)")
+        if name == "reproduce":
+            p.add_argument("--jobs", type=int, default=2, help="training runs at once (default 2)")
+        if name == "prepare":
+            p.add_argument("--force", action="store_true", help="convert even if the source run has not finished")
+    args = parser.parse_args(argv)
+
+    if args.command == "xml":
+        from mtnerve.bodies import body_spec
+
+        text = body_spec(args.body).xml_path.read_text()  # a walker's file, or the generated one
+        if args.out is None:
+            sys.stdout.write(text)
+        else:
+            args.out.write_text(text)
+        return 0
+    if args.command == "convert":
+        from mtnerve.transfer import transfer_checkpoint
+
+        path = transfer_checkpoint(
+            args.checkpoint, args.body, args.method, args.out, source_body=args.source_body, seed=args.seed
+        )
+        print(path)
+        return 0
+    if args.command == "prepare":
+        prepare(args.results, args.force)
+        return 0
+    if args.command == "zero-shot":
+        if args.episodes < 1 or not math.isfinite(args.episodes):
+            parser.error("--episodes must be at least 1")
+        zero_shot(args.results, args.episodes, args.family or list(FAMILIES))
+        return 0
+    if args.command == "curves":
+        curves(args.results)
+        return 0
+    return reproduce(args.results, args.jobs, args.episodes)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
