@@ -5,8 +5,8 @@ GPU, also the PPO update's time there against the CPU.
     python tools/bench_scaling.py [--config configs/nervenet_multitask.yaml] [--steps 40960]
                                   [--ranks 1 2 4] [--threads N] [key=value ...]
 
-Every run trains the same config for the same env steps (``env.envs_per_walker`` is set to the
-largest K, so every K splits the same envs); a run's rate is its env steps over its iterations'
+Every run trains the same config for the same env steps (``env.envs_per_walker`` is the config's,
+raised to the next multiple every K divides, so every K splits the same envs); a run's rate is its env steps over its iterations'
 time, leaving out the first iteration (start-up: imports, the kernel build, first allocations).
 Last line ``dp_speedup=<K=2 ÷ the best one-process CPU rate>`` (all threads, or K=1's one). Run it on an otherwise idle machine:
 other processes on the cores make every figure meaningless.
@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import subprocess
 import sys
@@ -47,6 +48,20 @@ def rate(run_dir: Path) -> tuple[float, float]:
     return steps / seconds, sum(r["time/update_s"] for r in later) / len(later)
 
 
+def config_envs(path: Path) -> int:
+    """The config's ``env.envs_per_walker``."""
+    import yaml
+
+    return int(yaml.safe_load(Path(path).read_text())["env"]["envs_per_walker"])
+
+
+def envs_for(wanted: int, ranks: list[int]) -> int:
+    """The smallest count of envs per body at least ``wanted`` that every K of ``ranks`` divides: the
+    config's own workload where it can be split, so the figures are those of the run it names."""
+    step = math.lcm(*ranks)
+    return -(-wanted // step) * step
+
+
 def train_args(args: argparse.Namespace, envs: int, threads: int, device: str) -> list[str]:
     return [
         "train", "--config", str(args.config), "--total-steps", str(args.steps), *args.overrides,
@@ -75,7 +90,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("overrides", nargs="*", metavar="key=value", help="config overrides for every run")
     args = p.parse_args(argv)
     ranks = args.ranks or default_ranks(os.cpu_count() or 1)
-    envs = max(ranks)
+    envs = envs_for(config_envs(args.config), ranks)
     print(f"config {args.config}, {args.steps} env steps per run, env.envs_per_walker={envs}, {os.cpu_count()} cores")
     results: dict[str, float] = {}
     with tempfile.TemporaryDirectory() as tmp:
