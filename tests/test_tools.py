@@ -2,6 +2,7 @@
 
 import importlib.util
 import json
+import math
 from pathlib import Path
 
 import pytest
@@ -184,3 +185,12 @@ def test_multitask_ratio_refuses_a_pattern_without_walker_and_a_missing_run(run,
     assert "{walker}" in capsys.readouterr().err
     with pytest.raises(SystemExit, match="no metrics.jsonl"):
         ratio.main(["--pair", "x", str(run), str(tmp_path / "missing-{walker}")])
+
+
+def test_bench_scaling_splits_the_configs_own_envs_when_every_rank_count_divides_them():
+    bench = tool("bench_scaling")
+    for wanted, ranks in [(8, [1, 2]), (8, [1, 2, 4, 8, 16]), (5, [1, 2, 3]), (1, [1])]:
+        envs = bench.envs_for(wanted, ranks)
+        assert envs >= wanted and all(envs % k == 0 for k in ranks)
+        assert envs - math.lcm(*ranks) < wanted  # the smallest such count
+    assert bench.envs_for(8, [1, 2]) == 8 == bench.config_envs(REPO / "configs/nervenet_multitask.yaml")
