@@ -32,7 +32,7 @@ import numpy as np
 
 __all__ = ["DEFAULT_GRID", "STUDY_LEVELS", "SweepResult", "factors_for", "run_sweep"]
 
-# The original study's five levels per walker, as (original value, levels); see shared/facts/walkers.md.
+# The original study's five levels per walker, as (original value, levels) of the perturbed quantity.
 _STUDY_RAW: dict[str, dict[str, tuple[float, tuple[float, ...]]]] = {
     "Hopper": {"mass": (1000, (950, 900, 850, 800, 750)), "strength": (200, (250, 300, 350, 400, 450))},
     "HalfHumanoid": {"mass": (1000, (1100, 1200, 1300, 1400, 1500)), "strength": (100, (150, 200, 250, 300, 350))},

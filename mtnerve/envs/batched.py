@@ -7,9 +7,8 @@ and the reward, termination, observation and reset bookkeeping runs once on ``(n
 instead of once per env in Python. ``Batch`` stores each simulation as its ``mjSTATE_INTEGRATION``
 row (warm start included) and is bit-identical to a loop of ``mj_step`` over one ``MjData`` per
 simulation at any thread count (its documentation; ``tests/test_envs.py`` checks the whole env step
-against the envs themselves). With 8 envs of each of the five walkers on 2 threads, the rollout's env
-stepping ran at 9801 and 13163 env steps/s against 6714 and 10441 for the same envs one by one on 2
-Python threads (two runs of ``tools/bench_envs.py``'s stepping line).
+against the envs themselves). Its speed against stepping the envs one by one is in docs/benchmarks.md
+(``tools/bench_envs.py``).
 
 The envs themselves are kept: they hold each simulation's model (``mass_scale`` and
 ``strength_scale`` edits included), task constants and reset-noise generator, which the batch uses
