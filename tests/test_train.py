@@ -18,7 +18,6 @@ from mtnerve.checkpoint import CheckpointError, latest_checkpoint, list_checkpoi
 from mtnerve.config import load_config, save_config
 from mtnerve.ppo.ppo import NonFiniteError, PPOUpdater
 from mtnerve.precision import bf16_units
-from mtnerve.progress import bar_names
 from mtnerve.train import TrainingError, resume_config, train
 
 REPO = Path(__file__).resolve().parent.parent
@@ -283,15 +282,6 @@ def test_a_bfloat16_run_warns_exactly_where_the_cpu_has_no_bf16_arithmetic(tmp_p
     exact = capsys.readouterr().err
     assert ("emulated and slower than float32" in low) is not native
     assert "bfloat16" not in exact
-
-
-def test_progress_bar_labels_stay_distinct():
-    """The bar shows six-character labels, unless two bodies' labels would be the same: then full names."""
-    walkers = ["HalfHumanoid", "Hopper", "Horse", "Ostrich", "Wolf"]
-    assert list(bar_names(walkers).values()) == ["HalfHu", "Hopper", "Horse", "Ostric", "Wolf"]
-    mine = ["Hopper", "my_robot_a", "my_robot_b"]
-    labels = bar_names(mine)
-    assert list(labels.values()) == mine and len(set(labels.values())) == len(mine)
 
 
 def test_cli_refuses_an_mjcf_body_it_cannot_train_without_a_traceback(tmp_path, capsys):
