@@ -27,7 +27,7 @@ from mtnerve.envs.walker_env import WalkerEnv
 from mtnerve.fast.propagation import SUPPORTED, Variant
 from mtnerve.files import atomic_write_bytes
 from mtnerve.models.config import LAYER_LISTS, MLP_KINDS, MODEL_CHOICES, MODEL_KINDS, ModelConfig, ignored_options
-from mtnerve.walkers import WALKERS
+from mtnerve.walkers import WALKERS, TerminationRule
 
 
 class ConfigError(ValueError):
@@ -100,15 +100,25 @@ class EnvConfig:
 
     walkers: bundled bodies by name (the five walkers, docs/bodies.md); each is one task.
     xml_files: paths of MJCF files, each one more task on the generic env ``mtnerve/Walker-v0`` and
-        named by its file's stem; stored absolute.
+        named by its file's stem; stored absolute. ``gymnasium:NAME`` is gymnasium's own MuJoCo asset
+        ``NAME`` (``gymnasium:ant.xml``), wherever gymnasium is installed.
     envs_per_walker: environments per body, the same for every body (equal timesteps per task).
     env_kwargs: keyword arguments passed to every environment (e.g. ``ctrl_cost``, ``mass_scale``).
+    body_kwargs: options for one body, keyed by its name (a walker's, or an MJCF file's stem), over
+        ``env_kwargs``: a user's body's fall rule (``termination``), control step (``frame_skip``)
+        and costs, e.g. ``{ant: {frame_skip: 5, termination: {torso_z_range: [0.2, 1.0]}}}``
+        (docs/custom-bodies.md). ``mtnerve eval`` applies them to the body of that name.
     """
 
     walkers: list[str] = field(default_factory=lambda: list(WALKERS))
     xml_files: list[str] = field(default_factory=list)
     envs_per_walker: int = 2
     env_kwargs: dict[str, Any] = field(default_factory=dict)
+    body_kwargs: dict[str, dict[str, Any]] = field(default_factory=dict)
+
+    def options(self, name: str) -> dict[str, Any]:
+        """The environment options of the body ``name``: ``env_kwargs`` updated by its ``body_kwargs``."""
+        return {**self.env_kwargs, **self.body_kwargs.get(name, {})}
 
     @property
     def num_tasks(self) -> int:
@@ -272,6 +282,40 @@ def _build(cls: type, data: Any, prefix: str) -> Any:
     return cls(**kwargs)
 
 
+GYMNASIUM_PREFIX = "gymnasium:"
+
+
+def resolve_asset(path: str) -> str:
+    """``gymnasium:ant.xml`` → the path of gymnasium's MuJoCo asset ``ant.xml``; any other path as given."""
+    if not path.startswith(GYMNASIUM_PREFIX):
+        return path
+    import gymnasium.envs.mujoco
+
+    return str(Path(gymnasium.envs.mujoco.__file__).parent / "assets" / path[len(GYMNASIUM_PREFIX) :])
+
+
+def check_env_options(options: dict[str, Any], key: str) -> None:
+    """Refuse an environment option ``WalkerEnv`` does not take, or a ``termination`` it cannot read,
+    naming ``key.<option>``. The options go to gym.make (its max_episode_steps) and on to WalkerEnv
+    (its keyword-only options); the rollout sets body_nodes and the env checker itself."""
+    params = inspect.signature(WalkerEnv.__init__).parameters
+    known = sorted(
+        [k for k, param in params.items() if param.kind is inspect.Parameter.KEYWORD_ONLY and k != "body_nodes"]
+        + ["max_episode_steps"]
+    )
+    for k in options:
+        if k not in known:
+            raise ConfigError(f"{key}.{k}: not an environment option; the options are {known}")
+    rule = options.get("termination")
+    if isinstance(rule, dict):
+        fields = sorted(f.name for f in dataclasses.fields(TerminationRule))
+        for k in rule:
+            if k not in fields:
+                raise ConfigError(f"{key}.termination.{k}: not a termination rule field; the fields are {fields}")
+    elif rule is not None:
+        raise ConfigError(f"{key}.termination: expected a mapping of rule fields, got {rule!r}")
+
+
 def _check_values(cfg: Config) -> None:
     """Range checks; each error names its key."""
 
@@ -333,16 +377,11 @@ def _check_values(cfg: Config) -> None:
              f"{x!r} would be named {names[j]!r} like an earlier body; rename the file")  # fmt: skip
     need(e.num_tasks > 0, "env.walkers", "no bodies to train on (env.walkers and env.xml_files are both empty)")
     need(e.envs_per_walker > 0, "env.envs_per_walker", f"must be positive, got {e.envs_per_walker}")
-    if e.env_kwargs:
-        # The options go to gym.make (its max_episode_steps) and on to WalkerEnv (its keyword-only
-        # options); the rollout sets body_nodes and the env checker itself.
-        params = inspect.signature(WalkerEnv.__init__).parameters
-        options = [
-            k for k, param in params.items() if param.kind is inspect.Parameter.KEYWORD_ONLY and k != "body_nodes"
-        ]
-        known = sorted([*options, "max_episode_steps"])
-        for k in e.env_kwargs:
-            need(k in known, f"env.env_kwargs.{k}", f"not an environment option; the options are {known}")
+    check_env_options(e.env_kwargs, "env.env_kwargs")
+    for name, opts in e.body_kwargs.items():
+        need(name in names, f"env.body_kwargs.{name}", f"names no body of the run; its bodies are {names}")
+        need(isinstance(opts, dict), f"env.body_kwargs.{name}", f"expected a mapping of options, got {opts!r}")
+        check_env_options(opts, f"env.body_kwargs.{name}")
 
     need(t.total_steps > 0, "train.total_steps", f"must be a positive number of env steps, got {t.total_steps}")
     need(t.torch_threads > 0, "train.torch_threads", f"must be positive, got {t.torch_threads}")
@@ -483,6 +522,7 @@ def config_from_dict(data: dict[str, Any] | None, overrides: list[str] | None = 
     """Build and validate a :class:`Config` from plain data (a parsed YAML file)."""
     data = apply_overrides(data or {}, overrides or [])
     cfg = _build(Config, data, "")
+    cfg.env.xml_files = [resolve_asset(x) for x in cfg.env.xml_files]
     _check_values(cfg)
     for key, why in ignored_run_options(cfg, _given_keys(data, cfg)):
         warnings.warn(f"{key} has no effect with {why}: the run trains the same as without it", stacklevel=2)

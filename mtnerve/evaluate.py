@@ -22,6 +22,7 @@ import gymnasium as gym
 import numpy as np
 import torch
 
+from mtnerve.config import ConfigError, check_env_options, parse_override
 from mtnerve.inference import LoadedPolicy, UnsupportedBodyError, load_policy
 from mtnerve.walkers import TerminationRule
 
@@ -106,12 +107,14 @@ def make_eval_env(
     *,
     mass_scale: float = 1.0,
     strength_scale: float = 1.0,
+    env_options: dict | None = None,
     **kwargs,
 ) -> gym.Env:
     """The environment to evaluate ``policy`` on: a registered id, or ``mtnerve/Walker-v0`` on an MJCF file.
 
-    The run's ``env.env_kwargs`` (e.g. a control cost) apply as in training, except the scales, which
-    are this call's. Raises :class:`EvalError` for an unknown id or an env that is not an mtnerve walker
+    The run's ``env.env_kwargs`` (e.g. a control cost) and the ``env.body_kwargs`` of the body of this
+    name (a walker's, or the MJCF file's stem) apply as in training, except the scales, which are this
+    call's; ``env_options`` (``mtnerve eval --env-option``) go over both. Raises :class:`EvalError` for an unknown id or an env that is not an mtnerve walker
     env, :class:`~mtnerve.morphology.MorphologyError` for an MJCF body mtnerve cannot read, and
     :class:`UnsupportedBodyError` for a body the model cannot drive.
     """
@@ -119,7 +122,14 @@ def make_eval_env(
 
     if (env_id is None) == (xml_file is None):
         raise EvalError("give exactly one of an env id or an MJCF file")
-    opts = {k: v for k, v in policy.config.env.env_kwargs.items() if k not in ("mass_scale", "strength_scale")}
+    if xml_file is not None:
+        name = Path(xml_file).stem
+    else:
+        name = (gym.registry[env_id].kwargs or {}).get("walker", "") if env_id in gym.registry else ""
+    opts = {k: v for k, v in policy.config.env.options(name).items() if k not in ("mass_scale", "strength_scale")}
+    if env_options:
+        check_env_options(env_options, "--env-option")
+        opts.update(env_options)
     opts.update(mass_scale=mass_scale, strength_scale=strength_scale, body_nodes=policy.config.model.body_nodes)
     opts.update(kwargs)
     if xml_file is not None:
@@ -194,17 +204,21 @@ def evaluate(
     strength_scale: float = 1.0,
     deterministic: bool = True,
     max_steps: int | None = None,
+    env_options: dict | None = None,
 ) -> EvalResult:
     """Run ``episodes`` episodes of ``policy`` (a LoadedPolicy or a checkpoint path) on ``env_id`` or ``xml_file``.
 
     Episode ``i`` starts from ``reset(seed=seed + i)``; stochastic actions draw from a torch generator
-    seeded with ``seed``, so a stochastic evaluation is reproducible too.
+    seeded with ``seed``, so a stochastic evaluation is reproducible too. ``env_options`` are
+    environment options over the run's own (:func:`make_eval_env`).
     """
     if episodes < 1:
         raise EvalError(f"episodes must be at least 1, got {episodes}")
     if not isinstance(policy, LoadedPolicy):
         policy = load_policy(policy)
-    env = make_eval_env(policy, env_id, xml_file, mass_scale=mass_scale, strength_scale=strength_scale)
+    env = make_eval_env(
+        policy, env_id, xml_file, mass_scale=mass_scale, strength_scale=strength_scale, env_options=env_options
+    )
     gen = None if deterministic else torch.Generator().manual_seed(seed)
     returns, lengths, distances = [], [], []
     try:
@@ -259,19 +273,42 @@ def add_eval_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentPars
     parser.add_argument("--stochastic", action="store_true", help="sample actions instead of the Gaussian mean")
     parser.add_argument("--max-steps", type=_count, help="cut episodes after this many steps (default: env limit)")
     parser.add_argument("--json", action="store_true", help="print the per-episode results as one JSON object")
+    parser.add_argument(
+        "--env-option",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="an environment option over the run's own (YAML value; repeatable), e.g. frame_skip=5 or "
+        "termination.torso_z_range=[0.2,1.0] (docs/custom-bodies.md)",
+    )
     return parser
+
+
+def parse_env_options(items: list[str]) -> dict:
+    """``["frame_skip=5", "termination.torso_z_range=[0.2,1.0]"]`` → ``{"frame_skip": 5, "termination":
+    {"torso_z_range": [0.2, 1.0]}}`` (values read as YAML, dotted keys nest)."""
+    out: dict = {}
+    for text in items:
+        path, value = parse_override(text)
+        node = out
+        for part in path[:-1]:
+            node = node.setdefault(part, {})
+            if not isinstance(node, dict):
+                raise ConfigError(f"--env-option {text}: {part} is already set to a value, not a mapping")
+        node[path[-1]] = value
+    return out
 
 
 def run_eval(args: argparse.Namespace) -> int:
     """``mtnerve eval``: print mean ± std return, length and distance. 0 on success, 2 (message on
     stderr, no traceback) for a checkpoint, env or body that cannot be used."""
     from mtnerve.checkpoint import CheckpointError
-    from mtnerve.config import ConfigError
     from mtnerve.morphology import MorphologyError
 
     threads = torch.get_num_threads()
     torch.set_num_threads(1)  # tiny networks, one observation per forward: more threads only contend
     try:
+        env_options = parse_env_options(args.env_option)
         policy = load_policy(args.checkpoint)
         result = evaluate(
             policy,
@@ -283,6 +320,7 @@ def run_eval(args: argparse.Namespace) -> int:
             strength_scale=args.strength_scale,
             deterministic=not args.stochastic,
             max_steps=args.max_steps,
+            env_options=env_options,
         )
     except (CheckpointError, ConfigError, EvalError, MorphologyError, UnsupportedBodyError) as exc:
         print(f"mtnerve eval: error: {exc}", file=sys.stderr)

@@ -42,6 +42,10 @@ class TerminationRule:
             (every torso of a Centipede, :mod:`mtnerve.bodies`).
         max_side_gap: neighbours in ``side_gap_bodies`` must stay less than this far apart in world y
             (a Centipede's chain must not fold sideways).
+        min_root_up: for a free-floating root (an Ant), the world-z component of the root's own z axis
+            must stay above this: 0 ends an episode once the torso tips past its side, so a flipped
+            body no longer earns the alive bonus (a height range alone cannot tell: a flipped Ant's
+            torso rests as high as a crouching one's).
     """
 
     torso_z_range: tuple[float, float] | None = None
@@ -51,6 +55,23 @@ class TerminationRule:
     body_z_range: dict[str, tuple[float, float]] = field(default_factory=dict)
     max_side_gap: float | None = None
     side_gap_bodies: tuple[str, ...] = ()
+    min_root_up: float | None = None
+
+    @classmethod
+    def from_dict(cls, fields: dict) -> TerminationRule:
+        """A rule from its fields as a config writes them (lists for pairs): ``{"torso_z_range": [0.2,
+        1.0]}`` gives the same rule as ``TerminationRule(torso_z_range=(0.2, 1.0))``."""
+        known = set(cls.__dataclass_fields__)
+        unknown = sorted(set(fields) - known)
+        if unknown:
+            raise ValueError(f"termination: unknown field {unknown[0]!r}; the fields are {sorted(known)}")
+        out = dict(fields)
+        for key in ("torso_z_range", "side_gap_bodies"):
+            if out.get(key) is not None:
+                out[key] = tuple(out[key])
+        if out.get("body_z_range"):
+            out["body_z_range"] = {k: tuple(v) for k, v in out["body_z_range"].items()}
+        return cls(**out)
 
 
 @dataclass(frozen=True)
@@ -81,6 +102,18 @@ class WalkerSpec:
         return f"mtnerve/Walker-{self.name}-v0"
 
 
+def root_quat_qpos(model: mujoco.MjModel, root_body: int) -> int:
+    """The qpos address of the root's orientation quaternion (w, x, y, z): its free joint's qpos[3:7].
+    Raises ValueError for a root without a free joint (a planar body: use ``max_abs_pitch``)."""
+    for j in range(model.body_jntadr[root_body], model.body_jntadr[root_body] + model.body_jntnum[root_body]):
+        if model.jnt_type[j] == mujoco.mjtJoint.mjJNT_FREE:
+            return int(model.jnt_qposadr[j]) + 3
+    raise ValueError(
+        "termination.min_root_up needs a free-floating root (a free joint on the root body); "
+        "a planar body's tilt rule is max_abs_pitch"
+    )
+
+
 def unhealthy_rows(
     rule: TerminationRule, model: mujoco.MjModel, root_body: int, pitch_qpos: int | None
 ) -> Callable[[np.ndarray, np.ndarray, np.ndarray, np.ndarray], np.ndarray]:
@@ -99,6 +132,8 @@ def unhealthy_rows(
     body_high = np.array([hi for _, hi in rule.body_z_range.values()], dtype=np.float64)
     chain = np.array([model.body(name).id for name in rule.side_gap_bodies], dtype=np.int64)
     max_gap = rule.max_side_gap if len(chain) > 1 else None
+    min_up = rule.min_root_up
+    quat = root_quat_qpos(model, root_body) if min_up is not None else 0
 
     def unhealthy(qpos: np.ndarray, qvel: np.ndarray, xpos: np.ndarray, site_xpos: np.ndarray) -> np.ndarray:
         bad = ~(np.isfinite(qpos).all(axis=1) & np.isfinite(qvel).all(axis=1))
@@ -116,6 +151,10 @@ def unhealthy_rows(
             bad |= ~((body_low < bz) & (bz < body_high)).all(axis=1)
         if max_gap is not None:
             bad |= (np.abs(np.diff(xpos[:, chain, 1], axis=1)) >= max_gap).any(axis=1)
+        if min_up is not None:  # the rotation's zz entry: 1 - 2 (x² + y²) of a unit quaternion (w, x, y, z)
+            q = qpos[:, quat : quat + 4]
+            up = 1.0 - 2.0 * (q[:, 1] ** 2 + q[:, 2] ** 2) / (q**2).sum(axis=1)
+            bad |= up <= min_up
         return bad
 
     return unhealthy
@@ -137,6 +176,8 @@ def unhealthy_check(
     body_bounds = [(model.body(name).id, lo, hi) for name, (lo, hi) in rule.body_z_range.items()]
     chain = [model.body(name).id for name in rule.side_gap_bodies]
     max_gap = rule.max_side_gap if len(chain) > 1 else None
+    min_up = rule.min_root_up
+    quat = root_quat_qpos(model, root_body) if min_up is not None else 0
     isfinite = math.isfinite
 
     def unhealthy(data: mujoco.MjData) -> bool:
@@ -158,6 +199,10 @@ def unhealthy_check(
             if not all(lo < xpos[b][2] < hi for b, lo, hi in body_bounds):
                 return True
             if max_gap is not None and any(abs(xpos[a][1] - xpos[b][1]) >= max_gap for a, b in zip(chain, chain[1:])):
+                return True
+        if min_up is not None:
+            w, x, y, z = qpos[quat : quat + 4]
+            if 1.0 - 2.0 * (x * x + y * y) / (w * w + x * x + y * y + z * z) <= min_up:
                 return True
         return False
 

@@ -27,6 +27,7 @@ TINY = {
 
 
 def write_campaign(tmp_path: Path, runs: list[dict], **extra) -> Path:
+    tmp_path.mkdir(parents=True, exist_ok=True)
     cfg = tmp_path / "tiny.yaml"
     cfg.write_text(yaml.safe_dump(TINY))
     for r in runs:
@@ -159,3 +160,31 @@ def test_table2_ratio_is_multi_over_single_as_multitask_ratio_computes_it(tmp_pa
         expect.append(100 * multi[w] / single[w])
         assert f"{multi[w]:.0f} (4.0 m), {100 * multi[w] / single[w]:.0f}%" in text
     assert mean == pytest.approx(sum(expect) / len(expect))
+
+
+def test_several_campaign_files_are_one_queue_in_their_order(tmp_path):
+    """With two jobs, the first file's two runs take both; the second file's run starts only once one
+    of them has finished, and when the first file's last run waits for its init_from, the idle job
+    goes to the second file."""
+    first = write_campaign(tmp_path / "one", [{"name": "a"}, {"name": "b", "seed": 1}], commit="HEAD")
+    second = write_campaign(tmp_path / "two", [{"name": "x"}], commit="HEAD")
+    out = run_tool("run", str(first), str(second), "--jobs", "2")
+    assert out.returncode == 0, out.stdout + out.stderr
+
+    def stamp(d: Path, file: str, key: str) -> str:
+        return json.loads((d / file).read_text())[key]
+
+    one, two = tmp_path / "one" / "results", tmp_path / "two" / "results"
+    assert stamp(two / "x", "campaign.json", "started") >= min(
+        stamp(one / n, "finished.json", "finished") for n in ("a", "b")
+    )
+    first_done = min(out.stdout.index("a: finished"), out.stdout.index("b: finished"))
+    assert out.stdout.index("starting x") > first_done
+
+    third = write_campaign(tmp_path / "three", [{"name": "p"}, {"name": "q", "init_from": str(tmp_path / "three" / "results" / "p")}], commit="HEAD")  # fmt: skip
+    fourth = write_campaign(tmp_path / "four", [{"name": "y"}], commit="HEAD")
+    out = run_tool("run", str(third), str(fourth), "--jobs", "2")
+    assert out.returncode == 0, out.stdout + out.stderr
+    assert out.stdout.index("starting y") < out.stdout.index("p: finished") < out.stdout.index("starting q")
+    status = run_tool("status", str(third), str(fourth))
+    assert status.stdout.count("== ") == 2 and "2/2 runs finished" in status.stdout

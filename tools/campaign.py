@@ -2,6 +2,11 @@
 
     python tools/campaign.py run configs/campaigns/table2.yaml [--jobs 2]
     python tools/campaign.py status configs/campaigns/table2.yaml
+    python tools/campaign.py run configs/campaigns/table2.yaml configs/campaigns/examples.yaml --jobs 2
+
+Several campaign files form one queue, in the order given: a run of a later file starts only when no
+run of an earlier one can (every earlier run is finished, training, waiting for its ``init_from`` or
+failed), so the first campaign keeps its priority and a job it leaves idle goes to the next.
 
 ``run`` starts every run of the campaign file that has not finished, resumes the ones that stopped
 (from their newest checkpoint) and skips the finished ones; with ``--jobs K`` it keeps K runs going
@@ -345,9 +350,12 @@ def finish_run(child: Child, rc: int) -> str:
 
 
 # ---------------------------------------------------------------------- run / status
-def run_campaign(campaign: Campaign, jobs: int) -> int:
+def run_campaign(campaigns: Campaign | list[Campaign], jobs: int) -> int:
+    """Train the runs of ``campaigns`` (one queue, in order) ``jobs`` at a time until none is left."""
+    campaigns = [campaigns] if isinstance(campaigns, Campaign) else campaigns
+    queue = [(c, spec) for c in campaigns for spec in c.runs]
     children: list[Child] = []
-    failed: set[str] = set()
+    failed: set[Path] = set()  # run dirs (unique across the queue: run names may repeat between files)
 
     def stop(signum, _frame):  # Ctrl-C / SIGTERM: the runs stop too (each resumes from its checkpoint)
         for c in children:
@@ -363,15 +371,15 @@ def run_campaign(campaign: Campaign, jobs: int) -> int:
                 children.remove(c)
                 msg = finish_run(c, rc)
                 if not msg.startswith("finished"):
-                    failed.add(c.spec.name)
+                    failed.add(c.run_dir)
                 print(f"campaign: {c.spec.name}: {msg}", flush=True)
-        busy = {c.spec.name for c in children}
+        busy = {c.run_dir for c in children}
         waiting = set()  # new runs whose init_from has not finished yet
-        for spec in campaign.runs:
+        for campaign, spec in queue:
             if len(children) >= jobs:
                 break
             run_dir = campaign.run_dir(spec)
-            if spec.name in busy or spec.name in failed or (run_dir / "finished.json").exists():
+            if run_dir in busy or run_dir in failed or (run_dir / "finished.json").exists():
                 continue
             if spec.init_from is not None and not has_checkpoint(run_dir) and not init_ready(spec.init_from):
                 waiting.add(spec.name)
@@ -384,20 +392,20 @@ def run_campaign(campaign: Campaign, jobs: int) -> int:
                 children.append(start_run(campaign, spec, fd))
             except (CampaignError, subprocess.CalledProcessError) as exc:
                 os.close(fd)
-                failed.add(spec.name)
+                failed.add(run_dir)
                 print(f"campaign: {spec.name}: cannot start: {exc}", flush=True)
                 continue
             print(f"campaign: {what} {spec.name} (pid {children[-1].proc.pid})", flush=True)
         if not children:
-            left = [s.name for s in campaign.runs if not (campaign.run_dir(s) / "finished.json").exists()]
-            others = [n for n in left if n not in failed and n not in waiting]
+            left = [(c.run_dir(s), s.name) for c, s in queue if not (c.run_dir(s) / "finished.json").exists()]
+            others = [n for d, n in left if d not in failed and n not in waiting]
             if others:
                 print(f"campaign: {', '.join(others)} run in another campaign process", flush=True)
             if waiting:
                 print(f"campaign: {', '.join(sorted(waiting))} wait for their init_from run to finish", flush=True)
             if failed or waiting:
                 if failed:
-                    print(f"campaign: not finished: {', '.join(sorted(failed))}", flush=True)
+                    print(f"campaign: not finished: {', '.join(sorted(d.name for d in failed))}", flush=True)
                 return 1
             print(
                 "campaign: every run is finished" if not others else "campaign: nothing left for this process",
@@ -468,17 +476,23 @@ def print_status(campaign: Campaign, jobs: int) -> None:
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("command", choices=["run", "status"])
-    parser.add_argument("campaign", type=Path, help="campaign file, e.g. configs/campaigns/table2.yaml")
+    parser.add_argument(
+        "campaigns", type=Path, nargs="+", metavar="campaign",
+        help="campaign file(s), e.g. configs/campaigns/table2.yaml; several form one queue in this order",
+    )  # fmt: skip
     parser.add_argument("--jobs", type=int, default=1, help="runs trained at once (one process each; default 1)")
     args = parser.parse_args(argv)
     if args.jobs < 1:
         parser.error(f"--jobs must be at least 1, got {args.jobs}")
     try:
-        campaign = load_campaign(args.campaign)
+        campaigns = [load_campaign(path) for path in args.campaigns]
         if args.command == "status":
-            print_status(campaign, args.jobs)
+            for i, campaign in enumerate(campaigns):
+                if len(campaigns) > 1:
+                    print(("\n" if i else "") + f"== {_shown(campaign.path)}")
+                print_status(campaign, args.jobs)
             return 0
-        return run_campaign(campaign, args.jobs)
+        return run_campaign(campaigns, args.jobs)
     except CampaignError as exc:
         print(f"campaign: {exc}", file=sys.stderr)
         return 2

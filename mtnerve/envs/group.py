@@ -237,7 +237,7 @@ def task_names(env_cfg: EnvConfig) -> list[str]:
 
 def make_env_fn(env_cfg: EnvConfig, task: int, body_nodes: bool = False) -> Callable[[], gym.Env]:
     """A constructor of one environment of task ``task`` (the checker is off: it costs per step)."""
-    kwargs = dict(env_cfg.env_kwargs, body_nodes=body_nodes)
+    kwargs = dict(env_cfg.options(task_names(env_cfg)[task]), body_nodes=body_nodes)
     if task < len(env_cfg.walkers):
         name = env_id(env_cfg.walkers[task])
     else:

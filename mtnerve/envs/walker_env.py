@@ -101,7 +101,7 @@ class WalkerEnv(gym.Env):
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
         if isinstance(termination, dict):
-            termination = TerminationRule(**termination)
+            termination = TerminationRule.from_dict(termination)
         self.termination = termination or TerminationRule()
         self.ctrl_cost_weight = 1e-3 if ctrl_cost is None else float(ctrl_cost)
         self.alive_bonus = 1.0 if alive_bonus is None else float(alive_bonus)
@@ -122,6 +122,13 @@ class WalkerEnv(gym.Env):
             raise MorphologyError(
                 f"{xml_file}: the root body {self.morphology.nodes[0].name!r} has no unactuated x slide or free joint, "
                 "so there is no forward motion to reward (an actuated joint is a joint node, not the root's)"
+            )
+        if self.contact_cost_weight and not (self.model.sensor_needstage == mujoco.mjtStage.mjSTAGE_ACC).any():
+            # mj_step fills cfrc_ext only for an acceleration-stage sensor: without one the cost is silently 0.
+            raise ValueError(
+                f"{xml_file}: contact_cost needs the contact forces cfrc_ext, which MuJoCo computes in a step only "
+                "when the model has an acceleration-stage sensor; add one (e.g. <sensor><accelerometer "
+                "site=.../></sensor>) or leave contact_cost at 0"
             )
         self._scale_model(self.mass_scale, self.strength_scale)
 
