@@ -17,4 +17,5 @@ if ! "$PY" -c "import torch" 2>/dev/null; then
         "$PY" -m pip install -q "torch==2.13.0"
     fi
 fi
-"$PY" -m pip install -q -e ".[dev]"
+# dev: pytest and ruff; bench: Stable-Baselines3, the peer of tools/bench_peer.py (tests/test_bench_peer.py).
+"$PY" -m pip install -q -e ".[dev,bench]"
