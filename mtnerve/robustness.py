@@ -256,9 +256,11 @@ def run_sweep(
         bar.close()
         writer.close()
 
-    result.rows = results_table([done[c.key] for c in cells], grid, study)
+    cell_rows = [done[c.key] for c in cells]
+    result.rows = results_table(cell_rows, grid, study)
     write_results_csv(result.rows, out / "results.csv")
-    (out / "summary.md").write_text(summary_markdown(result.rows, episodes, seed, max_steps))
+    se = study_ratio_se(cell_rows) if study else None
+    (out / "summary.md").write_text(summary_markdown(result.rows, episodes, seed, max_steps, se))
     if plots:
         plot_sweep(result.rows, out / "robustness.png")
     return result
@@ -311,8 +313,46 @@ def study_ratios(rows: Sequence[dict]) -> dict[tuple[str, str], dict[str, float]
     return {k: {w: float(np.mean(v)) for w, v in ws.items()} for k, ws in acc.items()}
 
 
-def summary_markdown(rows: Sequence[dict], episodes: int, seed: int, max_steps: int | None = None) -> str:
-    """The paper's form: perturbed ÷ original return, averaged over the study's five levels, per walker and on average."""
+def study_ratio_se(cell_rows: Sequence[dict], resamples: int = 500, seed: int = 0) -> dict[tuple[str, str], float]:
+    """``{(label, kind): bootstrap standard error of the walkers' average study ratio}``, the spread the
+    finite number of episodes per cell leaves in the Table 3 figure: each resample redraws every cell's
+    episode returns with replacement (the unperturbed cell included) and recomputes the average over
+    walkers of the mean ratio over the study's levels. Walkers whose unperturbed return is not positive
+    are left out, as in :func:`study_ratios`."""
+    labels = checkpoint_labels([(r["checkpoint"], r["model"]) for r in cell_rows])
+    by = {(r["checkpoint"], r["walker"], round(r["mass"], 6), round(r["strength"], 6)): r for r in cell_rows}
+    rng = np.random.default_rng(seed)
+
+    def draw(row: dict) -> np.ndarray:  # (resamples,) bootstrap means of the cell's episode returns
+        x = np.asarray(row["returns"], dtype=np.float64)
+        return x[rng.integers(0, len(x), size=(resamples, len(x)))].mean(axis=1)
+
+    out: dict[tuple[str, str], float] = {}
+    for ckpt in sorted({r["checkpoint"] for r in cell_rows}):
+        for kind in KINDS:
+            per_walker = []
+            for walker in sorted({r["walker"] for r in cell_rows if r["checkpoint"] == ckpt}):
+                base = by.get((ckpt, walker, 1.0, 1.0))
+                levels = STUDY_LEVELS.get(walker, {}).get(kind, ())
+                cells = [by.get((ckpt, walker, f, 1.0) if kind == "mass" else (ckpt, walker, 1.0, f)) for f in levels]
+                if base is None or base["mean"] <= 0 or not levels or any(c is None for c in cells):
+                    continue
+                b = np.maximum(draw(base), 1e-9)
+                per_walker.append(np.mean([draw(c) / b for c in cells], axis=0))
+            if per_walker:
+                out[(labels[ckpt], kind)] = float(np.std(np.mean(per_walker, axis=0), ddof=1))
+    return out
+
+
+def summary_markdown(
+    rows: Sequence[dict],
+    episodes: int,
+    seed: int,
+    max_steps: int | None = None,
+    se: dict[tuple[str, str], float] | None = None,
+) -> str:
+    """The paper's form: perturbed ÷ original return, averaged over the study's five levels, per walker and on
+    average; ``se`` (:func:`study_ratio_se`) adds each average's bootstrap standard error."""
     table = study_ratios(rows)
     walkers = sorted({r["walker"] for r in rows})
     lines = [
@@ -335,9 +375,13 @@ def summary_markdown(rows: Sequence[dict], episodes: int, seed: int, max_steps: 
                 continue
             vals = [ws.get(w, math.nan) for w in walkers]
             avg = float(np.nanmean(vals)) if any(not math.isnan(v) for v in vals) else math.nan
-            lines.append(f"| {label} | " + " | ".join(_pct(v) for v in vals) + f" | {_pct(avg)} |")
+            err = f" ± {100 * se[(label, k)]:.1f}" if se and (label, k) in se else ""
+            lines.append(f"| {label} | " + " | ".join(_pct(v) for v in vals) + f" | {_pct(avg)}{err} |")
         paper = ", ".join(f"{m} {_pct(v[kind])}" for m, v in PAPER_TABLE3.items())
         lines += ["", f"NerveNet paper, Table 3 ({kind}, average over five walkers): {paper}.", ""]
+        if se:
+            lines[-1:-1] = ["", "± : the bootstrap standard error of the average over the episodes per cell "
+                            "(every cell's episodes redrawn 500 times), in percentage points.", ""]  # fmt: skip
     lines += ["Levels (factor of the original value):", ""]
     for w in walkers:
         lv = STUDY_LEVELS.get(w)

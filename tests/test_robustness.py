@@ -4,6 +4,7 @@ import csv
 import json
 import math
 
+import numpy as np
 import pytest
 from helpers import one_env_config
 
@@ -115,3 +116,38 @@ def test_a_walker_a_checkpoint_cannot_drive_is_refused_before_any_cell(tmp_path)
     with pytest.raises(UnsupportedBodyError, match="cannot drive body 'Wolf'"):
         run_sweep([run], tmp_path / "sweep", walkers=["Hopper", "Wolf"], **SMALL)
     assert not (tmp_path / "sweep").exists()
+
+
+def _synthetic_cells(copies: int) -> list[dict]:
+    """Cells of one checkpoint on Hopper at every study level: five episode returns each (repeated
+    ``copies`` times: the same spread over more episodes); the perturbed cells return less."""
+    from mtnerve.robustness import STUDY_LEVELS
+
+    rng = np.random.default_rng(1)
+    rows = []
+    pairs = (
+        [(1.0, 1.0)]
+        + [(f, 1.0) for f in STUDY_LEVELS["Hopper"]["mass"]]
+        + [(1.0, f) for f in STUDY_LEVELS["Hopper"]["strength"]]
+    )
+    for m, s in pairs:
+        base = 1000.0 if (m, s) == (1.0, 1.0) else 700.0
+        returns = list(base + rng.normal(0, 150, 5)) * copies
+        rows.append({"checkpoint": "/x/ckpt.pt", "model": "nervenet", "walker": "Hopper", "mass": m,
+                     "strength": s, "returns": returns, "mean": float(np.mean(returns))})  # fmt: skip
+    return rows
+
+
+def test_the_study_ratios_standard_error_falls_with_the_square_root_of_the_episodes():
+    """The bootstrap SE of the Table 3 average is 0 for cells without spread, and the same spread over
+    four times the episodes halves it (the standard error of a mean)."""
+    from mtnerve.robustness import study_ratio_se
+
+    flat = _synthetic_cells(1)
+    for r in flat:
+        r["returns"] = [r["mean"]] * 5
+    assert max(study_ratio_se(flat).values()) < 1e-12
+    few, many = study_ratio_se(_synthetic_cells(1)), study_ratio_se(_synthetic_cells(4))
+    assert few.keys() == many.keys() and len(few) == 2
+    for key in few:
+        assert 0.01 < few[key] < 0.2 and 0.4 < many[key] / few[key] < 0.6
