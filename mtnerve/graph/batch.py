@@ -9,7 +9,13 @@ Every body's graph is fixed, so everything except the node features is index ari
 :meth:`GraphBatch.build` slices each body's cached tiled structure (:meth:`BodyGraph.tiles`, the
 single graph repeated with ``arange(K) * n_nodes`` offsets once) and adds each group's offsets (in
 numpy, which is several times faster than torch for such small arrays), and :meth:`GraphBatch.node_features` is one gather per node type from the concatenated flat
-observations. :class:`GraphBatchCache` keeps recent structures per key ``((body, k), ...)``.
+observations. :class:`GraphBatchCache` keeps recent structures per key ``((body, k), ...)`` and device.
+
+Devices: the structure is computed on the host (numpy) and its tensors are copied to the batch's
+``device`` once, when it is built; the models' index plans in :attr:`GraphBatch.derived` are made on
+that device too. So a policy on a GPU reads cached index tensors of its own device every call, with
+no host→device copy per step. On the CPU the tensors are the numpy arrays themselves (``.to("cpu")``
+returns its input), exactly as before there was a device.
 """
 
 from __future__ import annotations
@@ -142,7 +148,8 @@ class GraphBatch:
         batch[t] / ptr[t]: PyG's graph id per node / first node per graph (computed on first use).
         inv_deg[et]: ``(E,)`` numpy, 1 / (in-degree of the edge's target within that edge type).
         action_index: ``(sum k_i A_i,)`` joint rows giving each group's ``(k_i, A_i)`` actions, flattened.
-        derived: a scratch dict where models cache their own tensors computed from this structure.
+        device: where every tensor of the structure (and of ``derived``) lives; the numpy arrays stay on the host.
+        derived: a scratch dict where models cache their own tensors computed from this structure, on ``device``.
     """
 
     bodies: tuple[BodyGraph, ...]
@@ -157,15 +164,18 @@ class GraphBatch:
     action_sizes: tuple[int, ...]
     graph_offsets: tuple[int, ...]  # first graph id of each group
     node_offsets: dict[str, tuple[int, ...]]  # first node (of each type) of each group
+    device: torch.device = field(default_factory=lambda: torch.device("cpu"))
     derived: dict[Any, Any] = field(repr=False, default_factory=dict)
 
     # ------------------------------------------------------------------ construction
     @classmethod
-    def build(cls, groups: Sequence[tuple[BodyGraph, int]]) -> GraphBatch:
+    def build(cls, groups: Sequence[tuple[BodyGraph, int]], device: torch.device | str | None = None) -> GraphBatch:
         """Slice each body's tiled single-graph structure to ``k_i`` copies and add group offsets,
-        writing into preallocated arrays (fresh memory is slow to touch on this kind of machine).
+        writing into preallocated arrays (fresh memory is slow to touch on this kind of machine), and
+        copy the index tensors to ``device`` (by default the CPU, where nothing is copied).
 
         All bodies must share node types (they do when built with the same ``body_nodes`` flag)."""
+        device = torch.device("cpu" if device is None else device)
         if not groups:
             raise ValueError("a GraphBatch needs at least one group")
         bodies = tuple(g for g, _ in groups)
@@ -197,7 +207,7 @@ class GraphBatch:
                 a, b = offs[i], offs[i + 1]
                 np.multiply(tl["x_obs"][t][: b - a], obs_start[i] - 2, out=out[a:b])
                 out[a:b] += tl["x_rel"][t][: b - a]
-            x_index[t] = torch.from_numpy(out)
+            x_index[t] = torch.from_numpy(out).to(device)
 
         np_edges, inv_deg = {}, {}
         for et in edge_types:
@@ -230,10 +240,11 @@ class GraphBatch:
             x_index=x_index,
             np_edge_index=np_edges,
             inv_deg=inv_deg,
-            action_index=torch.from_numpy(acts),
+            action_index=torch.from_numpy(acts).to(device),
             action_sizes=tuple(g.morphology.act_dim for g in bodies),
             graph_offsets=tuple(graph_offsets),
             node_offsets=node_offsets,
+            device=device,
         )
 
     @classmethod
@@ -241,22 +252,25 @@ class GraphBatch:
         """The structure of an already collated PyG batch (``Batch.from_data_list`` of the groups'
         per-sample graphs, in group-major order), recomputing degrees and action rows from it.
         Uncached and slower than :meth:`build`; it exists so the same model can run on a PyG batch
-        (and to measure what the cache saves). ``x_index`` is empty: take features from ``data``."""
+        (and to measure what the cache saves). ``x_index`` is empty: take features from ``data``. The
+        structure's device is that of ``data``'s node features."""
         bodies = tuple(g for g, _ in groups)
         counts = tuple(int(k) for _, k in groups)
         node_types, edge_types = bodies[0].node_types, bodies[0].edge_types
         num_nodes = {t: int(data[t].num_nodes) for t in node_types}
+        device = data[node_types[0]].x.device
         np_edges, inv_deg = {}, {}
         for et in edge_types:
-            ei = data[et].edge_index.numpy()
+            ei = data[et].edge_index.cpu().numpy()
             deg = np.bincount(ei[1], minlength=num_nodes[et[2]]).astype(np.float32)
             np_edges[et] = ei
             inv_deg[et] = (1.0 / deg[ei[1]]).astype(np.float32) if ei.shape[1] else np.zeros(0, np.float32)
         acts_per_graph = np.repeat([g.morphology.act_dim for g in bodies], counts)
-        first_joint = data["joint"].ptr[:-1].numpy()
-        action_index = np.repeat(first_joint, acts_per_graph) + data["joint"].action_to_joint.numpy()
+        first_joint = data["joint"].ptr[:-1].cpu().numpy()
+        action_index = np.repeat(first_joint, acts_per_graph) + data["joint"].action_to_joint.cpu().numpy()
         graph_offsets = np.concatenate([[0], np.cumsum(counts)[:-1]]).astype(np.int64)
-        node_offsets = {t: tuple(int(data[t].ptr[o]) for o in graph_offsets) for t in node_types}
+        ptr = {t: data[t].ptr.cpu() for t in node_types}
+        node_offsets = {t: tuple(int(ptr[t][o]) for o in graph_offsets) for t in node_types}
         return cls(
             bodies=bodies,
             counts=counts,
@@ -266,17 +280,18 @@ class GraphBatch:
             x_index={},
             np_edge_index=np_edges,
             inv_deg=inv_deg,
-            action_index=torch.from_numpy(action_index),
+            action_index=torch.from_numpy(action_index).to(device),
             action_sizes=tuple(g.morphology.act_dim for g in bodies),
             graph_offsets=tuple(int(o) for o in graph_offsets),
             node_offsets=node_offsets,
+            device=device,
         )
 
     # Built on first use only: the rollout and the default NerveNet never need them.
     @cached_property
     def edge_index(self) -> dict[EdgeType, Tensor]:
         """``{edge type: (2, E)}`` block-diagonal type-local edge indices (int64)."""
-        return {et: torch.from_numpy(e) for et, e in self.np_edge_index.items()}
+        return {et: self.tensor(e) for et, e in self.np_edge_index.items()}
 
     @cached_property
     def ptr(self) -> dict[str, Tensor]:
@@ -284,7 +299,7 @@ class GraphBatch:
         out = {}
         for t in self.node_types:
             sizes = np.repeat([g.num_nodes[t] for g in self.bodies], self.counts)
-            out[t] = torch.from_numpy(np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64))
+            out[t] = self.tensor(np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64))
         return out
 
     @cached_property
@@ -293,12 +308,17 @@ class GraphBatch:
         out = {}
         for t in self.node_types:
             sizes = np.repeat([g.num_nodes[t] for g in self.bodies], self.counts)
-            out[t] = torch.from_numpy(np.repeat(np.arange(self.num_graphs, dtype=np.int64), sizes))
+            out[t] = self.tensor(np.repeat(np.arange(self.num_graphs, dtype=np.int64), sizes))
         return out
 
     @property
     def num_graphs(self) -> int:
         return int(sum(self.counts))
+
+    def tensor(self, array: np.ndarray) -> Tensor:
+        """A host array of this structure as a tensor on :attr:`device` (on the CPU: the array's own
+        memory). What the models cache in :attr:`derived` is made this way, once per structure."""
+        return torch.from_numpy(array).to(self.device)
 
     # ------------------------------------------------------------------ per call
     def node_features(self, obs: Sequence[Tensor]) -> dict[str, Tensor]:
@@ -306,7 +326,10 @@ class GraphBatch:
         (absent slots read 0, body nodes' slots read 1, as in :meth:`Morphology.node_features`)."""
         self._check_obs(obs)
         ref = obs[0]
-        pad = torch.tensor([0.0, 1.0], dtype=ref.dtype, device=ref.device)
+        key = ("pad", ref.dtype, ref.device)
+        pad = self.derived.get(key)
+        if pad is None:  # made once: torch.tensor of Python numbers is a host→device copy on a GPU
+            pad = self.derived[key] = torch.tensor([0.0, 1.0], dtype=ref.dtype, device=ref.device)
         flat = torch.cat([pad] + [o.reshape(-1) for o in obs])
         return {t: flat[self.x_index[t]] for t in self.node_types}
 
@@ -339,12 +362,12 @@ class GraphBatch:
         from torch_geometric.data import Batch, HeteroData
 
         if obs is None:
-            obs = [torch.zeros(k, g.morphology.obs_dim) for g, k in zip(self.bodies, self.counts)]
+            obs = [torch.zeros(k, g.morphology.obs_dim, device=self.device) for g, k in zip(self.bodies, self.counts)]
         x = self.node_features(obs)
         out = Batch(_base_cls=HeteroData)
         slice_dict: dict[Any, dict[str, Tensor]] = {}
         inc_dict: dict[Any, dict[str, Tensor]] = {}
-        zeros = torch.zeros(self.num_graphs, dtype=torch.long)
+        zeros = torch.zeros(self.num_graphs, dtype=torch.long, device=self.device)
         for t in self.node_types:
             out[t].x = x[t]
             out[t].num_nodes = self.num_nodes[t]
@@ -361,9 +384,7 @@ class GraphBatch:
             s, _, d = et
             out[et].edge_index = self.edge_index[et]
             per_graph = np.repeat([g.edge_index[et].shape[1] for g in self.bodies], self.counts)
-            slice_dict[et] = {
-                "edge_index": torch.from_numpy(np.concatenate([[0], np.cumsum(per_graph)]).astype(np.int64))
-            }
+            slice_dict[et] = {"edge_index": self.tensor(np.concatenate([[0], np.cumsum(per_graph)]).astype(np.int64))}
             inc = torch.stack([self.ptr[s][:-1], self.ptr[d][:-1]], dim=1).unsqueeze(-1)  # (G, 2, 1)
             inc_dict[et] = {"edge_index": inc}
         out._slice_dict = slice_dict
@@ -372,17 +393,15 @@ class GraphBatch:
         return out
 
     def _tiled_action_to_joint(self) -> Tensor:
-        return torch.from_numpy(
-            np.concatenate([np.tile(g.action_to_joint, k) for g, k in zip(self.bodies, self.counts)])
-        )
+        return self.tensor(np.concatenate([np.tile(g.action_to_joint, k) for g, k in zip(self.bodies, self.counts)]))
 
     def _action_ptr(self) -> Tensor:
         per_graph = np.repeat([g.morphology.act_dim for g in self.bodies], self.counts)
-        return torch.from_numpy(np.concatenate([[0], np.cumsum(per_graph)]).astype(np.int64))
+        return self.tensor(np.concatenate([[0], np.cumsum(per_graph)]).astype(np.int64))
 
 
 class GraphBatchCache:
-    """Recently used :class:`GraphBatch` structures per key ``((morphology, k), ...)`` (LRU).
+    """Recently used :class:`GraphBatch` structures per key ``((morphology, k), ...)`` and device (LRU).
 
     Rollouts reuse one key every step, and so do PPO minibatches when they are stratified (the same
     number of samples of every body, see :func:`mtnerve.ppo.ppo.minibatch_indices`); randomly mixed
@@ -404,16 +423,18 @@ class GraphBatchCache:
                 g = self._bodies[morphology] = BodyGraph.of(morphology, self.graph)
         return g
 
-    def get(self, groups: Sequence[tuple[Morphology, int]]) -> GraphBatch:
-        """The batch of these groups. Separate entries inside and outside ``torch.inference_mode``: the
-        index tensors a forward adds to ``derived`` under inference mode cannot be saved for a backward,
-        so a rollout and a PPO minibatch of the same group sizes must not share them."""
-        key = (torch.is_inference_mode_enabled(), tuple((m, int(k)) for m, k in groups))
+    def get(self, groups: Sequence[tuple[Morphology, int]], device: torch.device | str | None = None) -> GraphBatch:
+        """The batch of these groups with its tensors on ``device`` (by default the CPU), built on first
+        use. Separate entries per device, and inside and outside ``torch.inference_mode``: the index
+        tensors a forward adds to ``derived`` under inference mode cannot be saved for a backward, so a
+        rollout and a PPO minibatch of the same group sizes must not share them."""
+        dev = torch.device("cpu" if device is None else device)
+        key = (torch.is_inference_mode_enabled(), dev, tuple((m, int(k)) for m, k in groups))
         gb = self._batches.get(key)
         if gb is not None:
             self._batches.move_to_end(key)
             return gb
-        gb = GraphBatch.build([(self.body(m), k) for m, k in key[1]])
+        gb = GraphBatch.build([(self.body(m), k) for m, k in key[2]], dev)
         self._batches[key] = gb
         if len(self._batches) > self.max_size:
             self._batches.popitem(last=False)

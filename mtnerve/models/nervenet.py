@@ -13,7 +13,8 @@ parent's message + the mean of its children's messages" under mean aggregation.
 
 The whole mixed-body batch is one :class:`~mtnerve.graph.GraphBatch`; the index plans of every step
 (which message rows each node sums, the inverse in-degrees for ``mean``) are built once per batch
-structure, since the graphs are fixed. Each step's reference is :meth:`GraphNetwork._step` (messages,
+structure, since the graphs are fixed (and on the structure's device, the policy's: a policy on a GPU
+reads cached index tensors of its own device). Each step's reference is :meth:`GraphNetwork._step` (messages,
 ``index_select`` + ``index_add_`` over one message table per source type, update); the default network
 (one-Linear messages, mean/sum aggregation, GRU) runs on the fast backend's fused C++ step instead where
 :func:`mtnerve.fast.propagation.supports` says it computes it.
@@ -70,9 +71,10 @@ class EdgeAttention(nn.Module):
         z = self.lin(h_src)
         score = nn.functional.leaky_relu((z @ self.att_src)[src] + (h_dst @ self.att_dst)[dst], 0.2)
         n_dst = h_dst.shape[0]
-        peak = torch.full((n_dst,), -torch.inf, dtype=score.dtype).scatter_reduce(0, dst, score, "amax")
+        peak = torch.full((n_dst,), -torch.inf, dtype=score.dtype, device=score.device)
+        peak = peak.scatter_reduce(0, dst, score, "amax")
         w = torch.exp(score - peak[dst])
-        denom = torch.zeros(n_dst, dtype=w.dtype).index_add_(0, dst, w)
+        denom = torch.zeros(n_dst, dtype=w.dtype, device=w.device).index_add_(0, dst, w)
         alpha = w / denom[dst]
         out = torch.zeros_like(h_dst).index_add_(0, dst, z[src] * alpha[:, None])
         return torch.tanh(out)
@@ -151,11 +153,12 @@ class GraphNetwork(nn.Module):
 
     # ------------------------------------------------------------------ fixed index plans
     def _plan(self, gb: GraphBatch, dst_types: tuple[str, ...]) -> dict:
-        """Index tensors for one step that updates ``dst_types`` (cached in ``gb.derived``).
+        """Index tensors for one step that updates ``dst_types`` (cached in ``gb.derived``, on ``gb.device``).
 
         Each source type's message block has one row per (source node, outgoing edge type); the
         step's output stacks the ``dst_types`` rows. Per source type: the block rows each edge reads,
-        the output row it adds to and its weight (1 / in-degree for mean, 1 for sum)."""
+        the output row it adds to and its weight (1 / in-degree for mean, 1 for sum); ``np_by_source``
+        holds the same as host arrays, for the fused CPU step's plan."""
         key = ("mp", id(self), dst_types)
         plan = gb.derived.get(key)
         if plan is not None:
@@ -166,7 +169,7 @@ class GraphNetwork(nn.Module):
         for t in dst_types:
             dst_base[t] = acc
             acc += n[t]
-        by_source, per_type = {}, {}
+        by_source, np_by_source, per_type = {}, {}, {}
         for t in self.node_types:
             mine = [et for et in edges if et[0] == t]
             if not mine:
@@ -187,11 +190,13 @@ class GraphNetwork(nn.Module):
                     w[a:b] = gb.inv_deg[et]
                 if self.aggregation == "max" or self.message_kind == "attention":
                     # (rows of the source's message block, type-local targets, type-local sources)
-                    per_type[et] = (torch.from_numpy(src[a:b]), torch.from_numpy(ei[1]), torch.from_numpy(ei[0]))
-            by_source[t] = (torch.from_numpy(src), torch.from_numpy(dst), torch.from_numpy(w)[:, None])
+                    per_type[et] = (gb.tensor(src[a:b]), gb.tensor(ei[1]), gb.tensor(ei[0]))
+            np_by_source[t] = (src, dst, w[:, None])
+            by_source[t] = tuple(gb.tensor(x) for x in np_by_source[t])
         plan = {
             "edges": edges,
             "by_source": by_source,
+            "np_by_source": np_by_source,
             "sizes": [n[t] for t in dst_types],
             "n_all": acc,
             "per_type": per_type,
@@ -205,14 +210,14 @@ class GraphNetwork(nn.Module):
         spec = plan.get("fast_spec")
         if spec is not None:
             return spec
-        n, by_source = gb.num_nodes, plan["by_source"]
+        n, by_source = gb.num_nodes, plan["np_by_source"]
         sources = tuple(by_source)
         slots = {t: len(self.out_edges[t]) if t in self.message else 0 for t in self.node_types}
         aggregation = fast.propagation.AggregationPlan(
             [n[t] * slots[t] for t in sources],
-            [by_source[t][0].numpy() for t in sources],
-            [by_source[t][1].numpy() for t in sources],
-            [by_source[t][2].numpy() for t in sources],
+            [by_source[t][0] for t in sources],
+            [by_source[t][1] for t in sources],
+            [by_source[t][2] for t in sources],
             plan["n_all"],
         )
         spec = plan["fast_spec"] = fast.propagation.StepSpec(
@@ -331,7 +336,8 @@ class ValueReadout(nn.Module):
             if inv is None:
                 counts = (gb.ptr[t][1:] - gb.ptr[t][:-1]).to(torch.float32)
                 inv = gb.derived[key] = (1.0 / counts.clamp(min=1.0))[:, None]
-            s = torch.zeros(gb.num_graphs, h[t].shape[1], dtype=h[t].dtype).index_add_(0, gb.batch[t], h[t])
+            s = torch.zeros(gb.num_graphs, h[t].shape[1], dtype=h[t].dtype, device=h[t].device)
+            s = s.index_add_(0, gb.batch[t], h[t])
             pooled.append(s * inv)
         return self.head(torch.cat(pooled, dim=-1)).squeeze(-1)
 
@@ -410,11 +416,15 @@ class NerveNet(Policy):
             )
         return np.asarray([self._stem_id[s] for s in m.joint_stems], dtype=np.int64)
 
-    def _body_log_std(self, m: Morphology) -> Tensor:
-        """``(A,)`` log std of each actuator of ``m``."""
+    def _body_log_stds(self, gb: GraphBatch) -> list[Tensor]:
+        """``(A_i,)`` log std of each actuator of each group's body (the per-stem rows cached in ``gb.derived``)."""
         if self.cfg.log_std == "shared":
-            return self.log_std.expand(m.act_dim)
-        return self.log_std[torch.from_numpy(self._stem_ids(m)[m.action_to_joint])]
+            return [self.log_std.expand(g.morphology.act_dim) for g in gb.bodies]
+        rows = gb.derived.get("log_std_rows")
+        if rows is None:
+            rows = [gb.tensor(self._stem_ids(g.morphology)[g.morphology.action_to_joint]) for g in gb.bodies]
+            gb.derived["log_std_rows"] = rows
+        return [self.log_std[r] for r in rows]
 
     def _actions(self, gb: GraphBatch, h_joint: Tensor) -> Tensor:
         """Joint states ``(N_joint, d)`` → action means ``(N_joint,)``."""
@@ -425,8 +435,8 @@ class NerveNet(Policy):
             ids = np.concatenate([np.tile(self._stem_ids(g.morphology), k) for g, k in zip(gb.bodies, gb.counts)])
             order = np.argsort(ids, kind="stable")
             present = np.unique(ids)
-            rows = {int(s): torch.from_numpy(np.flatnonzero(ids == s)) for s in present}
-            plan = gb.derived["stem_rows"] = (rows, torch.from_numpy(np.argsort(order)))
+            rows = {int(s): gb.tensor(np.flatnonzero(ids == s)) for s in present}
+            plan = gb.derived["stem_rows"] = (rows, gb.tensor(np.argsort(order)))
         rows, inverse = plan
         parts = [self.action_head[self.stems[s]](h_joint.index_select(0, r)).squeeze(-1) for s, r in rows.items()]
         return torch.cat(parts)[inverse]
@@ -437,8 +447,9 @@ class NerveNet(Policy):
         log std ``(A_i,)``, value ``(k_i,)`` (``None`` entries for unseen bodies under value='mlp')."""
         resolved = [self.resolve(b) for b in bodies]
         gmorphs = [self._graph_morphology(m) for _, m in resolved]
-        gb = self.cache.get([(g, o.shape[0]) for g, o in zip(gmorphs, obs)])
-        return self._forward_graph(gb, gb.node_features(obs), obs, resolved, gmorphs, with_value)
+        device = obs[0].device if len(obs) else None  # the structure's tensors follow the observations'
+        gb = self.cache.get([(g, o.shape[0]) for g, o in zip(gmorphs, obs)], device)
+        return self._forward_graph(gb, gb.node_features(obs), obs, resolved, with_value)
 
     def forward_heterodata(
         self, data, obs: Sequence[Tensor], bodies: Sequence[Body], with_value: bool = True
@@ -452,12 +463,12 @@ class NerveNet(Policy):
         gmorphs = [self._graph_morphology(m) for _, m in resolved]
         gb = GraphBatch.from_heterodata(data, [(self.cache.body(g), o.shape[0]) for g, o in zip(gmorphs, obs)])
         x = {t: data[t].x for t in gb.node_types}
-        return self._forward_graph(gb, x, obs, resolved, gmorphs, with_value)
+        return self._forward_graph(gb, x, obs, resolved, with_value)
 
-    def _forward_graph(self, gb, x, obs, resolved, gmorphs, with_value: bool) -> PolicyOutput:
+    def _forward_graph(self, gb, x, obs, resolved, with_value: bool) -> PolicyOutput:
         h = self.policy_net(gb, x)
         mean = gb.split_actions(self._actions(gb, h["joint"]).float())
-        log_std = [self._body_log_std(g) for g in gmorphs]
+        log_std = self._body_log_stds(gb)
         value = self._values(gb, x, h, obs, resolved) if with_value else None
         return PolicyOutput(mean=mean, log_std=log_std, value=value)
 

@@ -69,13 +69,16 @@ def minibatch_indices(sizes: list[int], minibatch_size: int, generator: torch.Ge
 
 
 def make_minibatch(batches: list[TaskBatch], idx: Tensor, offsets: Tensor) -> Minibatch:
-    """Gather the rows ``idx`` (indices into the concatenation of all tasks' samples) grouped by task."""
+    """Gather the rows ``idx`` (indices into the concatenation of all tasks' samples) grouped by task.
+    The indices are worked out where ``idx`` is (the CPU generator's draws) and go to the samples'
+    device once per group (on the CPU: no copy)."""
     task_of = torch.searchsorted(offsets[1:], idx, right=True)
     mb = Minibatch([], [], [], [], [], [], [])
     for i, b in enumerate(batches):
         local = idx[task_of == i] - offsets[i]
         if local.numel() == 0:
             continue
+        local = local.to(b.obs.device)
         mb.tasks.append(i)
         mb.obs.append(b.obs[local])
         mb.actions.append(b.actions[local])
@@ -125,7 +128,8 @@ def ppo_loss(
     newlogp = torch.cat([gaussian_log_prob(m, s, a) for m, s, a in zip(out.mean, out.log_std, mb.actions)])
     group_w = torch.tensor(weights, device=adv.device)
     counts = torch.tensor(sizes, device=adv.device)
-    w = group_w.repeat_interleave(counts)  # (B,): the per-sample weight of every mean
+    # (B,): the per-sample weight of every mean (the output size given: no device-to-host read of counts)
+    w = group_w.repeat_interleave(counts, output_size=adv.numel())
 
     logratio = newlogp - old_logp
     ratio = logratio.exp()
@@ -273,6 +277,7 @@ class PPOUpdater:
             mb = Minibatch(local.tasks, [], [], [], [], local.advantages, [])
             for i, rows in zip(local.tasks, local.rows):
                 b = batches[i]
+                rows = rows.to(b.obs.device)  # once per group (on the CPU: no copy)
                 mb.obs.append(b.obs[rows]), mb.actions.append(b.actions[rows]), mb.logprobs.append(b.logprobs[rows])
                 mb.values.append(b.values[rows]), mb.returns.append(b.returns[rows])
             weights = [weight_of[i] for i in local.tasks]
