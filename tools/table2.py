@@ -200,13 +200,13 @@ def plot(runs: list[Run], out: Path, smooth: int = 5) -> None:
     plt.close(fig)
 
 
-def write_between_markers(doc: Path, text: str) -> None:
-    body = doc.read_text() if doc.exists() else f"{BEGIN}\n{END}\n"
-    if BEGIN not in body or END not in body:
-        raise SystemExit(f"error: {doc} has no {BEGIN} … {END} section to fill")
-    head, rest = body.split(BEGIN, 1)
-    _, tail = rest.split(END, 1)
-    doc.write_text(f"{head}{BEGIN}\n{text}\n{END}{tail}")
+def write_between_markers(doc: Path, text: str, begin: str = BEGIN, end: str = END) -> None:
+    body = doc.read_text() if doc.exists() else f"{begin}\n{end}\n"
+    if begin not in body or end not in body:
+        raise SystemExit(f"error: {doc} has no {begin} … {end} section to fill")
+    head, rest = body.split(begin, 1)
+    _, tail = rest.split(end, 1)
+    doc.write_text(f"{head}{begin}\n{text}\n{end}{tail}")
 
 
 def main(argv: list[str] | None = None) -> int:
