@@ -125,6 +125,18 @@ class LoadedPolicy:
         self._body(morphology)
 
     # ------------------------------------------------------------------ acting
+    def joint_states(self, obs: np.ndarray | Tensor, morphology: Morphology) -> np.ndarray:
+        """Raw observations ``(k, obs_dim)`` of ``morphology`` → each joint's final propagation state,
+        ``(k, J, d)`` float32, in the body's joint order (graph models only: an MLP has no joint states)."""
+        if not hasattr(self.policy, "joint_states"):
+            raise UnsupportedBodyError(f"model kind {self.model_kind!r} has no per-joint states (graph models only)")
+        body = self._body(morphology)
+        x = torch.as_tensor(obs, dtype=torch.float32).reshape(-1, morphology.obs_dim)
+        with torch.inference_mode():
+            if self.obs_normalizer is not None:
+                x = self.obs_normalizer.normalize(x, morphology)
+            return self.policy.joint_states([x], [body])[0].float().numpy()
+
     def act(
         self,
         obs: np.ndarray | Tensor,

@@ -131,3 +131,40 @@ def test_the_random_baseline_draws_uniform_actions_reproducibly():
     a = evaluate_random(mtnerve.env_id("Snake-3"), episodes=2, seed=4, max_steps=30)
     b = evaluate_random(mtnerve.env_id("Snake-3"), episodes=2, seed=4, max_steps=30)
     assert a.returns == b.returns and a.lengths == [30, 30] and a.model == "random"
+
+
+def test_joint_states_are_what_the_shared_output_network_reads(tmp_path):
+    """The output network applied to ``joint_states`` of each actuator's joint gives ``act``'s action
+    means, on the training body and on a larger one; an MLP has no joint states."""
+    policy = load_policy(_tiny_run(tmp_path, "nervenet", "Centipede-4"))
+    rng = np.random.default_rng(0)
+    for target in ("Centipede-4", "Centipede-8"):
+        m = body(target)
+        obs = rng.normal(size=(3, m.obs_dim)).astype(np.float32)
+        states = policy.joint_states(obs, m)
+        assert states.shape == (3, m.num_nodes("joint"), policy.config.model.hidden)
+        with torch.no_grad():
+            mean = policy.policy.action_head(torch.as_tensor(states)).squeeze(-1).numpy()[:, m.action_to_joint]
+        np.testing.assert_allclose(policy.act(obs, m, low=-np.inf, high=np.inf), mean, rtol=1e-5, atol=1e-6)
+    with pytest.raises(UnsupportedBodyError, match="no per-joint states"):
+        load_policy(_tiny_run(tmp_path, "mlp", "Centipede-4")).joint_states(obs, body("Centipede-4"))
+
+
+def test_the_pca_picture_is_drawn_for_two_bodies(tmp_path):
+    import importlib.util
+    from pathlib import Path
+
+    spec = importlib.util.spec_from_file_location(
+        "tools_transfer", Path(__file__).parent.parent / "tools" / "transfer.py"
+    )
+    tool = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(tool)
+    run = _tiny_run(tmp_path, "nervenet", "Snake-3")
+    out = tool.joint_pca(run, ["Snake-3", "Snake-5"], tmp_path / "pca.png", steps=20)
+    assert out.stat().st_size > 10_000 and out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert [tool.joint_role(n) for n in ("left_hip_2", "right_ankle_0", "body_yaw_1", "rot_2")] == [
+        "hip",
+        "ankle",
+        "body",
+        "body",
+    ]

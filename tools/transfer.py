@@ -15,6 +15,7 @@ and the pieces on their own:
 
     python tools/transfer.py xml Centipede-8 [--out FILE]          # a generated body's MJCF
     python tools/transfer.py convert --checkpoint RUN --method mlpaa --body Centipede-8 --out DIR
+    python tools/transfer.py pca --checkpoint RUN --bodies Centipede-6 Centipede-8 --out docs/transfer_pca.png
 
 ``zero-shot`` evaluates every method on every target (Centipede 8, 10, 12, 20, 40, CpCentipede 8, 10
 from the Centipede-6 runs; Snake 4, 5, 6 from the Snake-3 runs), ``--episodes`` deterministic episodes
@@ -31,6 +32,8 @@ import math
 import subprocess
 import sys
 from pathlib import Path
+
+import numpy as np
 
 REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
@@ -269,6 +272,73 @@ def reproduce(results: Path, jobs: int, episodes: int) -> int:
     return 0
 
 
+# ---------------------------------------------------------------------- the joint states' PCA
+def joint_role(name: str) -> str:
+    """A joint's role for the PCA picture, from its name: ``hip``, ``ankle`` or ``body`` (a torso or snake joint)."""
+    return "hip" if "hip" in name else "ankle" if "ankle" in name else "body"
+
+
+def episode_joint_states(policy, body: str, steps: int, seed: int) -> tuple[np.ndarray, list[str], float]:
+    """One deterministic episode of ``policy`` on ``body``: every step's joint states ``(T, J, d)``, the
+    joints' names and the distance travelled."""
+    import gymnasium as gym
+
+    from mtnerve.envs import env_id
+
+    env = gym.make(env_id(body))
+    morph = env.unwrapped.morphology
+    obs, info = env.reset(seed=seed)
+    states, distance = [], 0.0
+    for _ in range(steps):
+        states.append(policy.joint_states(obs[None], morph)[0])
+        obs, _, terminated, truncated, info = env.step(policy.act(obs, morph))
+        distance = float(info.get("distance", distance))
+        if terminated or truncated:
+            break
+    env.close()
+    names = [n.name for n in morph.nodes if n.type == "joint"]
+    return np.stack(states), names, distance
+
+
+def joint_pca(checkpoint: Path, bodies: list[str], out: Path, steps: int = 1000, seed: int = 0) -> Path:
+    """The paper's picture of a graph policy's joint states: every joint's final propagation state at
+    every step of one deterministic episode on each body, projected on the two principal components of
+    all of them together (one projection, so the bodies' clouds are comparable), coloured by role."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from mtnerve.inference import load_policy
+
+    policy = load_policy(checkpoint)
+    runs = [episode_joint_states(policy, b, steps, seed) for b in bodies]
+    flat = np.concatenate([s.reshape(-1, s.shape[-1]) for s, _, _ in runs])
+    mean = flat.mean(axis=0)
+    _, sv, vt = np.linalg.svd(flat - mean, full_matrices=False)
+    explained = sv**2 / (sv**2).sum()
+    fig, axes = plt.subplots(1, len(bodies), figsize=(4.2 * len(bodies), 4), sharex=True, sharey=True, squeeze=False)
+    colours = {"hip": "C0", "ankle": "C1", "body": "C2"}
+    for ax, body, (states, names, distance) in zip(axes[0], bodies, runs):
+        xy = (states - mean) @ vt[:2].T  # (T, J, 2)
+        for role, colour in colours.items():
+            cols = [j for j, n in enumerate(names) if joint_role(n) == role]
+            if cols:
+                pts = xy[:, cols].reshape(-1, 2)
+                ax.scatter(pts[:, 0], pts[:, 1], s=2, alpha=0.3, color=colour, label=f"{role} ({len(cols)})")
+        ax.set_title(f"{body}: {len(states)} steps, {distance:.1f} m")
+        ax.set_xlabel(f"PC 1 ({100 * explained[0]:.0f}%)")
+        ax.grid(alpha=0.3)
+        ax.legend(markerscale=5, fontsize=8)
+    axes[0][0].set_ylabel(f"PC 2 ({100 * explained[1]:.0f}%)")
+    fig.suptitle(f"final joint states of {checkpoint}, one deterministic episode per body (seed {seed})", fontsize=9)
+    fig.tight_layout()
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=120)
+    plt.close(fig)
+    return out
+
+
 # ---------------------------------------------------------------------- command line
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="tools/transfer.py", description=__doc__.split("\n\n")[0])
@@ -283,6 +353,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--source-body", help="the checkpoint's task to start from (default: its first)")
     p.add_argument("--seed", type=int, default=0, help="seed of MLPP's fresh input layer")
     p.add_argument("--out", required=True, type=Path, help="run dir to write (checkpoints/ckpt_0000000.pt)")
+    p = sub.add_parser("pca", help="PCA picture of a graph policy's joint states on several bodies")
+    p.add_argument("--checkpoint", required=True, type=Path, help="a graph model's run dir or checkpoint")
+    p.add_argument("--bodies", required=True, nargs="+", help="e.g. Centipede-6 Centipede-8")
+    p.add_argument("--steps", type=int, default=1000, help="at most this many steps per episode (default 1000)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", required=True, type=Path, help="PNG to write")
     for name, text in (("prepare", "write the MLPP/MLPAA starting points of the fine-tuning runs"),
                        ("zero-shot", "evaluate every method on every target body"),
                        ("curves", "fine-tuning vs from-scratch summary and plots"),
@@ -318,6 +394,14 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     if args.command == "prepare":
         prepare(args.results, args.force)
+        return 0
+    if args.command == "pca":
+        from mtnerve.inference import UnsupportedBodyError
+
+        try:
+            print(joint_pca(args.checkpoint, args.bodies, args.out, args.steps, args.seed))
+        except UnsupportedBodyError as exc:
+            parser.error(str(exc))
         return 0
     if args.command == "zero-shot":
         if args.episodes < 1 or not math.isfinite(args.episodes):

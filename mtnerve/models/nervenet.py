@@ -451,6 +451,18 @@ class NerveNet(Policy):
         gb = self.cache.get([(g, o.shape[0]) for g, o in zip(gmorphs, obs)], device)
         return self._forward_graph(gb, gb.node_features(obs), obs, resolved, with_value)
 
+    def joint_states(self, obs: Sequence[Tensor], bodies: Sequence[Body]) -> list[Tensor]:
+        """obs[i] ``(k_i, obs_dim_i)`` (normalised) → the joints' final propagation states per group,
+        ``(k_i, J_i, d)`` in the body's joint order: what the shared output network reads (the paper's
+        PCA of joint states)."""
+        resolved = [self.resolve(b) for b in bodies]
+        gmorphs = [self._graph_morphology(m) for _, m in resolved]
+        gb = self.cache.get([(g, o.shape[0]) for g, o in zip(gmorphs, obs)], obs[0].device if len(obs) else None)
+        h = self.policy_net(gb, gb.node_features(obs))["joint"]
+        sizes = [g.num_nodes("joint") for g in gmorphs]
+        parts = h.split([k * n for (_, k), n in zip([(g, o.shape[0]) for g, o in zip(gmorphs, obs)], sizes)])
+        return [part.reshape(o.shape[0], n, -1) for part, o, n in zip(parts, obs, sizes)]
+
     def forward_heterodata(
         self, data, obs: Sequence[Tensor], bodies: Sequence[Body], with_value: bool = True
     ) -> PolicyOutput:
