@@ -182,15 +182,11 @@ def test_init_from_that_would_copy_nothing_is_refused_and_leaves_no_run(trained,
 @pytest.mark.parametrize("name", ["multitask-nervenet.pt", "multitask-mlp-sharing.pt"])
 def test_the_shipped_policies_load_and_drive_every_walker(name):
     """The checkpoints in checkpoints/ load through the safe loader and act on each of the five walkers."""
-    import gymnasium as gym
-
-    import mtnerve
-
     path = Path(__file__).resolve().parent.parent / "checkpoints" / name
     policy = load_policy(path)
     assert policy.global_step == 5_000_000 and sorted(m.name for m in policy.morphologies) == sorted(mtnerve.WALKERS)
     for walker in mtnerve.WALKERS:
-        env = gym.make(mtnerve.env_id(walker))
+        env = gymnasium.make(mtnerve.env_id(walker))
         obs, _ = env.reset(seed=0)
         action = policy.act(obs, env.unwrapped.morphology)
         assert action.shape == env.action_space.shape and env.action_space.contains(action)
