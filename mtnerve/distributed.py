@@ -11,7 +11,6 @@ from dataclasses import dataclass, field
 from datetime import timedelta
 from typing import Any
 
-import numpy as np
 import torch
 import torch.distributed as dist
 from torch import Tensor
@@ -107,14 +106,6 @@ def stop() -> None:
     """Leave the process group (closing this rank's connections, so a peer still waiting fails at once)."""
     if dist.is_initialized():
         dist.destroy_process_group()
-
-
-def rank_seed(seed: int, rank: int) -> int:
-    """The RNG seed of ``rank``: ``seed`` itself on rank 0 (so one process computes what it always
-    did), and independent streams on the others (exploration noise must differ between ranks)."""
-    if rank == 0:
-        return seed
-    return int(np.random.SeedSequence([seed, rank]).generate_state(1)[0])
 
 
 def resolve_device(spec: str, key: str) -> torch.device:

@@ -43,7 +43,7 @@ from mtnerve.checkpoint import (
     set_rng_state,
 )
 from mtnerve.config import Config, check_world, config_from_dict, load_config, save_config
-from mtnerve.distributed import Comm, launched_world, rank_seed, resolve_device
+from mtnerve.distributed import Comm, launched_world, resolve_device
 from mtnerve.envs.group import EnvStepper, Episode, TaskEnvs, build_tasks, reset_tasks, task_names
 from mtnerve.files import atomic_write_bytes
 from mtnerve.inference import init_from_checkpoint
@@ -53,7 +53,7 @@ from mtnerve.ppo.buffer import RolloutBuffer, TaskBatch
 from mtnerve.ppo.gae import compute_gae
 from mtnerve.ppo.normalizer import ObsNormalizer, RewardScaler
 from mtnerve.ppo.ppo import NonFiniteError, PPOUpdater
-from mtnerve.ppo.rollout import RolloutTimes, collect_rollout
+from mtnerve.ppo.rollout import EnvShare, RolloutTimes, collect_rollout
 from mtnerve.precision import bf16_warning, matmul_precision
 from mtnerve.progress import bar_text, summary_from_metrics
 
@@ -410,24 +410,28 @@ class IterationResult:
 
 def collect(run: Run, steps: int) -> tuple[RolloutTimes, list[Episode]]:
     """This process's rollout of ``steps`` control steps into ``run.buffer``; the finished episodes of
-    every process. A data-parallel run then merges every rank's normaliser statistics (each rank
-    normalised with the statistics at the rollout's start plus its own observations)."""
+    every process. A data-parallel rank acts with its rows of the run-wide exploration noise and
+    normalises with every rank's statistics of each step (see :func:`share_rollout`), so K ranks
+    collect what one process holding all the envs would."""
     t = run.cfg.train
-    sharded = run.comm.world > 1
-    if sharded:
-        for norm in (run.obs_norm, run.reward_scaler):
-            if norm is not None:
-                norm.open_tally()
+    share = EnvShare(run.first_env, run.envs, run.cfg.env.envs_per_walker) if run.comm.world > 1 else None
     torch.set_num_threads(t.rollout_threads)
     times = collect_rollout(run.rollout_policy, run.tasks, run.buffer, run.obs_norm, run.reward_scaler, steps,
-                            run.stepper, run.rollout_device)  # fmt: skip
+                            run.stepper, run.rollout_device, share)  # fmt: skip
     torch.set_num_threads(t.torch_threads)
-    if not sharded:
+    if share is None:
         return times, times.episodes
+    return times, [ep for part in run.comm.gather_objects(times.episodes) for ep in part]
+
+
+def share_rollout(run: Run) -> None:
+    """Tie a data-parallel rank's normalisers to the other ranks': each step's statistics are summed
+    over the ranks (in rank order, so every rank gets the same numbers)."""
+    if run.comm.world == 1:
+        return
     for norm in (run.obs_norm, run.reward_scaler):
         if norm is not None:
-            norm.merge_tally(lambda x: torch.stack(run.comm.gather(x)).sum(0))  # in rank order: the same on every rank
-    return times, [ep for part in run.comm.gather_objects(times.episodes) for ep in part]
+            norm.share(lambda x: torch.stack(run.comm.gather(x)).sum(0))
 
 
 def advantages(run: Run, steps: int) -> None:
@@ -533,11 +537,14 @@ def _train(
     comm.barrier()  # every rank has looked at the run dir before rank 0 changes it
     if comm.main:
         run_dir.mkdir(parents=True, exist_ok=True)
-    seed_everything(cfg.train.seed)  # on every rank: the same initial weights
+    # On every rank: the same initial weights, and one generator state the ranks keep in step (each
+    # draws every env's exploration noise and uses its own envs' rows; mtnerve/ppo/rollout.py).
+    seed_everything(cfg.train.seed)
     if comm.main and (warning := bf16_warning(cfg.train.precision)) is not None:
         print(f"mtnerve: {warning}", file=sys.stderr)
 
     run = build_run(cfg, run_dir, comm, device, rollout_device)
+    share_rollout(run)
     metrics = MetricsLog(run_dir / "metrics.jsonl") if comm.main else None
     if ckpt is not None:
         restore(run, ckpt)
@@ -553,8 +560,6 @@ def _train(
         start_fresh(run, init_from, created)
         if metrics is not None:
             save_config(cfg, run_dir / "config.yaml")
-        if comm.rank > 0:
-            seed_everything(rank_seed(cfg.train.seed, comm.rank))  # each rank's own exploration noise
     reset_envs(run, ckpt)
 
     wb = _wandb_run(cfg, run_dir) if comm.main else None

@@ -16,6 +16,7 @@ import torch
 import torch.distributed as dist
 import torch.multiprocessing as mp
 from helpers import tiny_config
+from torch import Tensor
 
 from mtnerve.checkpoint import CheckpointError, latest_checkpoint, load_checkpoint, restore_policy
 from mtnerve.config import Config, ConfigError, check_world, save_config
@@ -77,27 +78,28 @@ def updated_state(cfg: Config, batches: list[TaskBatch], comm: Comm = SINGLE, en
             "adam": updater.optimizer.state_dict()["state"], "stats": stats}  # fmt: skip
 
 
-def normaliser_parts(cfg: Config, comm: Comm) -> tuple[dict, dict]:
-    """A rank's observation normaliser and reward scaler after tallying its share of fixed data and merging."""
+def normaliser_parts(cfg: Config, comm: Comm) -> list[tuple[dict, dict, Tensor, Tensor]]:
+    """After each of 7 steps of fixed data: a rank's (or one process's) observation and reward
+    statistics, its normalised observations and scaled rewards (2 envs per body: rank r holds env r)."""
     bodies = task_morphologies(cfg.env)
     g = torch.Generator().manual_seed(1)
     obs_norm, scaler = ObsNormalizer(), RewardScaler(len(bodies), 2 // comm.world, 0.99)
-    obs_norm.open_tally()
-    scaler.open_tally()
-    for _ in range(7):  # 7 steps of 2 envs per body: rank r sees env r (of 2 ranks), one process both
+    if comm.world > 1:
+        obs_norm.share(lambda x: torch.stack(comm.gather(x)).sum(0))
+        scaler.share(lambda x: torch.stack(comm.gather(x)).sum(0))
+    out = []
+    for t in range(7):
         obs = [torch.randn(2, b.obs_dim, generator=g) * 3 + 1 for b in bodies]
         rewards = torch.rand(len(bodies), 2, generator=g)
+        done = torch.zeros(len(bodies), 2, dtype=torch.bool)
+        done[:, 1] = t == 3  # env 1 of every body ends an episode at step 3
         if comm.world > 1:
-            obs, rewards = [x[comm.rank : comm.rank + 1] for x in obs], rewards[:, comm.rank]
+            obs, rewards, done = [x[comm.rank : comm.rank + 1] for x in obs], rewards[:, comm.rank], done[:, comm.rank]
         obs_norm.update(obs, bodies)
-        scaler(rewards.reshape(-1), torch.zeros(rewards.numel(), dtype=torch.bool))
-
-    def total(x):
-        return torch.stack(comm.gather(x)).sum(0)
-
-    obs_norm.merge_tally(total)
-    scaler.merge_tally(total)
-    return obs_norm.rms.state_dict(), scaler.rms.state_dict()
+        scaled = scaler(rewards.reshape(-1), done.reshape(-1))
+        normed = torch.cat([obs_norm.normalize(x, b).reshape(-1) for x, b in zip(obs, bodies)])
+        out.append((obs_norm.rms.state_dict(), scaler.rms.state_dict(), normed, scaled))
+    return out
 
 
 def _rank_worker(rank: int, world: int, store: str, out_dir: str) -> None:
@@ -151,11 +153,17 @@ def test_two_ranks_make_the_update_of_one_process_holding_all_envs(two_ranks):
     assert stats == ranks[1]["update"]["stats"]
 
 
-def test_merged_normaliser_statistics_are_those_of_all_the_data(two_ranks):
+def test_each_ranks_normalisers_hold_the_statistics_of_all_the_data_at_every_step(two_ranks):
     single, ranks = two_ranks
-    for r in ranks:
-        for merged, whole in zip(r["normaliser"], single["normaliser"]):
-            assert_close_tree(merged, whole, rtol=1e-10, atol=1e-12)
+    for r, rank in enumerate(ranks):
+        for step, (mine, whole) in enumerate(zip(rank["normaliser"], single["normaliser"], strict=True)):
+            for stats, stats_whole in zip(mine[:2], whole[:2]):  # observation and reward statistics
+                assert_close_tree(stats, stats_whole, rtol=1e-10, atol=1e-12)
+            # what the rank hands the policy and the buffer: its envs' rows of the one process's
+            n_obs = [b.obs_dim for b in task_morphologies(tiny_config().env)]
+            rows = torch.cat([x.view(2, -1)[r] for x in whole[2].split([2 * d for d in n_obs])])
+            torch.testing.assert_close(mine[2], rows, rtol=1e-6, atol=1e-6, msg=f"step {step}")
+            torch.testing.assert_close(mine[3], whole[3].view(-1, 2)[:, r], rtol=1e-6, atol=1e-7, msg=f"step {step}")
 
 
 # ---------------------------------------------------------------------- torchrun runs
@@ -222,6 +230,24 @@ def test_a_killed_two_rank_run_resumes_and_ends_at_its_total_steps(killed_and_re
     assert ckpt["global_step"] == 1024 and ckpt["world_size"] == 2
     assert len(ckpt["rank_rng"]) == 2
     assert [len(e["envs"]) for e in ckpt["envs"]] == [2, 2]  # every rank's envs, in run-wide order
+
+
+def test_a_killed_and_resumed_two_rank_run_replays_the_uninterrupted_one_process_run(killed_and_resumed, tmp_path):
+    # Each rank acts with its envs' rows of the one process's exploration noise and normalises with
+    # every rank's statistics of each step, so 2 ranks train the 1-process run: the same episodes,
+    # losses and weights up to float rounding (the summed gradients' order), killed or not.
+    one = tmp_path / "one"
+    train(tiny_config("train.total_steps=1024"), one)
+    rows_one, rows_two = read_metrics(one), read_metrics(killed_and_resumed)
+    assert len(rows_one) == len(rows_two) == 8
+    for a, b in zip(rows_one, rows_two):
+        assert a["episodes"] == b["episodes"], a["iteration"]
+        for key in ("return/Hopper", "length/Hopper", "return/Wolf", "policy_loss", "value_loss", "approx_kl", "lr"):
+            assert (a[key] is None) == (b[key] is None), key
+            if a[key] is not None:
+                assert b[key] == pytest.approx(a[key], rel=1e-4, abs=1e-7), (a["iteration"], key)
+    p_one, p_two = load_checkpoint(one)["policy"], load_checkpoint(killed_and_resumed)["policy"]
+    assert_close_tree(p_two, p_one, rtol=1e-4, atol=1e-5)
 
 
 def test_a_two_rank_checkpoint_evaluates_in_one_process(killed_and_resumed):

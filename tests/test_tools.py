@@ -221,3 +221,13 @@ def test_table3_combines_sweeps_and_its_gap_is_the_difference_of_the_two_models_
     assert "| nervenet (nn) | 90.0% | 90.0% | 90.0% | 90.0% | 90.0% | 90.0% ± 0.0 |" in text
     assert "| mlp_sharing (mlp) | 40.0% |" in text
     assert capsys.readouterr().out.splitlines()[-1] == "nervenet_minus_mlp_sharing=50.0 50.0"
+
+
+def test_dp_learning_check_paired_difference_matches_the_statistics_module():
+    import statistics
+
+    diffs = [-96.0, -189.0, -350.0, 40.0]
+    mean, se = tool("dp_learning_check").paired(diffs)
+    assert mean == pytest.approx(statistics.mean(diffs))
+    assert se == pytest.approx(statistics.stdev(diffs) / math.sqrt(len(diffs)))
+    assert math.isnan(tool("dp_learning_check").paired([3.0])[1])  # one seed has no spread

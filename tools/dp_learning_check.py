@@ -11,10 +11,12 @@ resumed (both are SIGKILL-safe), so the command can be repeated until it is done
 walker is the mean over its last ``--last`` logged iterations of ``return/<walker>``, as in
 ``tools/multitask_ratio.py``.
 
-K ranks do not replay one process's rollout: each rank draws its own exploration noise, so the two
-runs of one seed are two samples of the same training procedure. The yardstick is therefore the
-spread between seeds: the table gives, per walker, the K-rank run's return minus the one-process
-run's of the same seed, beside the one-process runs' seed-to-seed difference. The last line is
+K ranks replay the one-process run (the same exploration noise per env, the same normaliser
+statistics each step, the same update), up to the order of float sums; MuJoCo's chaos amplifies
+those last bits over a long run, so the two runs of a seed agree at first and later part like two
+samples of one training procedure. The yardstick for what remains is the spread between seeds: the
+table gives, per walker, the K-rank run's return minus the one-process run's of the same seed, and a
+second table its mean and standard error over the seeds. The last line is
 ``dp_vs_1proc_mean_abs_diff=<mean |Δ| over walkers and seeds> seed_to_seed_mean_abs_diff=<the same
 between the one-process runs of consecutive seeds>``.
 """
@@ -129,6 +131,34 @@ def plot(dirs: dict[tuple[int, int], Path], seeds: list[int], ranks: int, out: P
     print(f"wrote {out}")
 
 
+def paired(diffs: list[float]) -> tuple[float, float]:
+    """Mean and standard error over seeds of the K-rank minus one-process differences of one walker
+    (SE NaN with fewer than two seeds)."""
+    n = len(diffs)
+    mean = sum(diffs) / n
+    if n < 2:
+        return mean, math.nan
+    var = sum((d - mean) ** 2 for d in diffs) / (n - 1)
+    return mean, math.sqrt(var / n)
+
+
+def print_paired(finals: dict, walkers: list[str], seeds: list[int], ranks: int) -> None:
+    """Per walker, the seeds' paired difference: its mean, standard error and their ratio (about
+    ±2 or beyond is a difference that seed noise alone rarely makes; with few seeds, read it loosely)."""
+    print(
+        f"\n| walker | mean Δ ({ranks} ranks − 1 process) | SE over {len(seeds)} seeds | mean Δ ÷ SE | Δ ÷ 1-process return |"
+    )
+    print("|---|---|---|---|---|")
+    for w in walkers:
+        pairs = [(finals[(s, 1)].get(w), finals[(s, ranks)].get(w)) for s in seeds]
+        pairs = [(one, dp) for one, dp in pairs if one is not None and dp is not None]
+        if not pairs:
+            continue
+        mean, se = paired([dp - one for one, dp in pairs])
+        base = sum(one for one, _ in pairs) / len(pairs)
+        print(f"| {w} | {mean:+.0f} | {se:.0f} | {mean / se:+.1f} | {100 * mean / base:+.0f}% |")
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--config", type=Path, default=REPO / "configs" / "default.yaml")
@@ -161,6 +191,7 @@ def main(argv: list[str] | None = None) -> int:
             if x is not None and y is not None:
                 seed_diffs.append(abs(x - y))
         print(f"| {w} | " + " | ".join(cells) + " |")
+    print_paired(finals, walkers, args.seeds, args.ranks)
     if args.plot:
         plot(dirs, args.seeds, args.ranks, args.plot)
     mean = lambda xs: sum(xs) / len(xs) if xs else math.nan

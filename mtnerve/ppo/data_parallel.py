@@ -65,16 +65,18 @@ class Shard:
 
     def generator(self) -> torch.Generator:
         """A CPU generator in the state of rank 0's global torch generator, the same on every rank:
-        the minibatch permutations rank 0 would have drawn itself."""
+        the minibatch permutations rank 0 would have drawn itself. (The ranks keep their global
+        generators in step, so it is each rank's own state too; taking rank 0's makes the
+        minibatches the same on every rank even where they are not.)"""
         state = self.comm.broadcast(torch.get_rng_state())
         gen = torch.Generator()
         gen.set_state(state)
         return gen
 
     def finish(self, gen: torch.Generator) -> None:
-        """Advance rank 0's global generator past the draws made from ``gen`` (as one process's would be)."""
-        if self.comm.main:
-            torch.set_rng_state(gen.get_state())
+        """Advance every rank's global generator past the draws made from ``gen`` (as one process's
+        would be), keeping the ranks' generators in step for the next rollout's noise."""
+        torch.set_rng_state(gen.get_state())
 
     def local_rows(self, idx: Tensor, cfg: PPOConfig) -> LocalMinibatch:
         """Global minibatch ``idx`` (indices into the concatenation of every task's global samples) →

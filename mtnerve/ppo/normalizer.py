@@ -64,24 +64,6 @@ class RunningMeanStd:
             setattr(self, key, value.clone())
 
 
-class Tally:
-    """A data-parallel rank's observations of one rollout, as sums: during the rollout each rank
-    normalises with the statistics at its start plus its own observations, and at its end every
-    rank's statistics become those at its start plus *every* rank's (Chan et al.'s merge of one batch
-    of all the rollout's data, the same result as the one process's per-step updates)."""
-
-    def __init__(self, rms: RunningMeanStd) -> None:
-        self.start = rms.state_dict()
-        self.sums = torch.zeros(3, *rms.mean.shape, dtype=torch.float64)
-
-    def add(self, sums: Tensor) -> None:
-        self.sums += sums
-
-    def merge_into(self, rms: RunningMeanStd, sum_over_ranks: Callable[[Tensor], Tensor]) -> None:
-        rms.load_state_dict(self.start)
-        rms.update_from_sums(sum_over_ranks(self.sums))
-
-
 def stat_keys() -> list[tuple[str, str]]:
     """The statistics kept: one per (node type, feature name), in a fixed order."""
     return [(t, name) for t, names in NODE_FEATURES.items() for name in names]
@@ -105,7 +87,8 @@ class ObsNormalizer:
             k += len(names)
         self._index: dict[Morphology, Tensor] = {}
         self._scale_cache: tuple[Tensor, Tensor] | None = None
-        self.tally: Tally | None = None
+        # A data-parallel rank's sum over the ranks (see :meth:`share`); None in one process.
+        self.sum_over_ranks: Callable[[Tensor], Tensor] | None = None
 
     def stat_index(self, body: Morphology) -> Tensor:
         """``(obs_dim,)``: which statistic each flat observation entry of ``body`` uses."""
@@ -131,24 +114,20 @@ class ObsNormalizer:
         return sums
 
     def update(self, obs: Sequence[Tensor], bodies: Sequence[Morphology]) -> None:
-        """Fold a batch of raw observations (one ``(k_i, obs_dim_i)`` group per body) into the statistics
-        (and into the open tally, see :meth:`open_tally`)."""
+        """Fold a batch of raw observations (one ``(k_i, obs_dim_i)`` group per body) into the statistics;
+        in a data-parallel run, every rank's batch of this step (see :meth:`share`)."""
         sums = self.batch_sums(obs, bodies)
-        if self.tally is not None:
-            self.tally.add(sums)
+        if self.sum_over_ranks is not None:
+            sums = self.sum_over_ranks(sums)
         self.rms.update_from_sums(sums)
         self._scale_cache = None
 
-    def open_tally(self) -> None:
-        """Start tallying this process's observations (a data-parallel rank, at a rollout's start)."""
-        self.tally = Tally(self.rms)
-
-    def merge_tally(self, sum_over_ranks: Callable[[Tensor], Tensor]) -> None:
-        """The statistics at :meth:`open_tally` updated with every rank's tallied observations as one
-        batch, the same on every rank (``sum_over_ranks``: a tensor summed over the ranks)."""
-        self.tally.merge_into(self.rms, sum_over_ranks)
-        self.tally = None
-        self._scale_cache = None
+    def share(self, sum_over_ranks: Callable[[Tensor], Tensor]) -> None:
+        """Make this a data-parallel rank's normaliser: each :meth:`update` folds in the sums of every
+        rank's observations of the step (``sum_over_ranks``: a tensor summed over the ranks, the same
+        on every rank), so every rank normalises each step with the statistics one process holding
+        all the envs would have (three numbers per statistic per step cross the network)."""
+        self.sum_over_ranks = sum_over_ranks
 
     def _mean_inv_std(self) -> tuple[Tensor, Tensor]:
         if self._scale_cache is None:
@@ -186,29 +165,27 @@ class RewardScaler:
         self.gamma, self.clip, self.epsilon = gamma, clip, epsilon
         self.rms = RunningMeanStd((num_tasks,))
         self.returns = torch.zeros(num_tasks * envs_per_task, dtype=torch.float64)
-        self.tally: Tally | None = None
+        self.sum_over_ranks: Callable[[Tensor], Tensor] | None = None  # see ObsNormalizer.share
 
     def __call__(self, reward: Tensor, done: Tensor, update: bool = True) -> Tensor:
         """reward, done: ``(num_envs,)`` of one control step → scaled rewards ``(num_envs,)`` float32."""
         self.returns = self.returns * self.gamma + reward.to(torch.float64)
         if update:
             per_task = self.returns.view(self.num_tasks, self.envs_per_task)
-            self.rms.update_from_moments(per_task.mean(1), per_task.var(1, unbiased=False), self.envs_per_task)
-            if self.tally is not None:
-                self.tally.add(torch.stack([torch.full((self.num_tasks,), float(self.envs_per_task), dtype=torch.float64),
-                                            per_task.sum(1), per_task.pow(2).sum(1)]))  # fmt: skip
+            if self.sum_over_ranks is None:
+                self.rms.update_from_moments(per_task.mean(1), per_task.var(1, unbiased=False), self.envs_per_task)
+            else:  # every rank's envs of this step: count, Σ and Σ² per task, summed over the ranks
+                count = torch.full((self.num_tasks,), float(self.envs_per_task), dtype=torch.float64)
+                self.rms.update_from_sums(
+                    self.sum_over_ranks(torch.stack([count, per_task.sum(1), per_task.pow(2).sum(1)]))
+                )
         self.returns = torch.where(done, torch.zeros_like(self.returns), self.returns)
         std = (self.rms.var + self.epsilon).sqrt().repeat_interleave(self.envs_per_task)
         return (reward.to(torch.float64) / std).clamp(-self.clip, self.clip).to(torch.float32)
 
-    def open_tally(self) -> None:
-        """As :meth:`ObsNormalizer.open_tally`, for each task's discounted returns."""
-        self.tally = Tally(self.rms)
-
-    def merge_tally(self, sum_over_ranks: Callable[[Tensor], Tensor]) -> None:
-        """As :meth:`ObsNormalizer.merge_tally`."""
-        self.tally.merge_into(self.rms, sum_over_ranks)
-        self.tally = None
+    def share(self, sum_over_ranks: Callable[[Tensor], Tensor]) -> None:
+        """As :meth:`ObsNormalizer.share`, for each task's discounted returns."""
+        self.sum_over_ranks = sum_over_ranks
 
     def state_dict(self) -> dict:
         return {**self.rms.state_dict(), "returns": self.returns.clone()}

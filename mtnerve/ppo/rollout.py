@@ -28,12 +28,32 @@ class RolloutTimes:
     episodes: list[Episode] = field(default_factory=list)
 
 
-def sample_actions(policy: Policy, obs: list[Tensor], bodies: Sequence[int]):
-    """One forward for all groups: ``(actions, logprobs, values)`` per group, shapes ``(k, A)``, ``(k,)``, ``(k,)``."""
+@dataclass(frozen=True)
+class EnvShare:
+    """A data-parallel rank's envs of each body: run-wide envs ``first … first + count − 1`` of ``total``.
+
+    Every rank draws the exploration noise of *all* ``total`` envs from a generator in the same
+    state on every rank (the one process's), and uses its own rows: so K ranks act with exactly the
+    noise one process holding every env would draw, each env's its own."""
+
+    first: int
+    count: int
+    total: int
+
+    def noise(self, like: Tensor) -> Tensor:
+        """Standard normal noise for this rank's ``like`` ``(count, A)``: rows ``first …`` of a ``(total, A)`` draw."""
+        full = torch.randn(self.total, *like.shape[1:], dtype=like.dtype, device=like.device)
+        return full[self.first : self.first + self.count]
+
+
+def sample_actions(policy: Policy, obs: list[Tensor], bodies: Sequence[int], share: EnvShare | None = None):
+    """One forward for all groups: ``(actions, logprobs, values)`` per group, shapes ``(k, A)``, ``(k,)``, ``(k,)``;
+    ``share``: a data-parallel rank's rows of the run-wide noise (by default noise for ``k`` rows)."""
     out = policy(obs, list(bodies), with_value=True)
     actions, logprobs = [], []
     for mean, log_std in zip(out.mean, out.log_std):
-        a = mean + torch.randn_like(mean) * log_std.exp()
+        noise = torch.randn_like(mean) if share is None else share.noise(mean)
+        a = mean + noise * log_std.exp()
         actions.append(a)
         logprobs.append(gaussian_log_prob(mean, log_std, a))
     return actions, logprobs, out.value
@@ -48,10 +68,12 @@ def collect_rollout(
     num_steps: int,
     stepper: EnvStepper | None = None,
     device: torch.device | None = None,
+    share: EnvShare | None = None,
 ) -> RolloutTimes:
     """Fill the first ``num_steps`` rows of ``buffer`` from the environments' current state, stepping
     the envs with ``stepper`` (by default one thread). The policy's forwards run on ``device`` (its
-    own, by default the CPU); the envs, normalisers and buffer stay on the CPU."""
+    own, by default the CPU); the envs, normalisers and buffer stay on the CPU. ``share``: this
+    process's envs of a data-parallel run (see :class:`EnvShare`)."""
     dev = device if device is not None else torch.device("cpu")
     times = RolloutTimes()
     stepper = stepper if stepper is not None else EnvStepper(tasks)
@@ -73,7 +95,7 @@ def collect_rollout(
             t0 = time.perf_counter()
             obs = normalize([torch.from_numpy(task.obs) for task in tasks], update=True)
             actions, logprobs, values = (
-                [y.cpu() for y in ys] for ys in sample_actions(policy, [x.to(dev) for x in obs], bodies)
+                [y.cpu() for y in ys] for ys in sample_actions(policy, [x.to(dev) for x in obs], bodies, share)
             )  # .to / .cpu return their input where it is already there: no copies on the CPU
             for i in bodies:
                 buffer.obs[i][t] = obs[i]
