@@ -421,7 +421,10 @@ def collect(run: Run, steps: int) -> tuple[RolloutTimes, list[Episode]]:
     torch.set_num_threads(t.torch_threads)
     if share is None:
         return times, times.episodes
-    return times, [ep for part in run.comm.gather_objects(times.episodes) for ep in part]
+    # Every rank's episodes, in the order one process would have finished them (step, body, env).
+    mine = [(t, i, share.first + j, ep) for (t, i, j), ep in zip(times.episode_keys, times.episodes, strict=True)]
+    every = sorted((x for part in run.comm.gather_objects(mine) for x in part), key=lambda x: x[:3])
+    return times, [ep for *_, ep in every]
 
 
 def share_rollout(run: Run) -> None:

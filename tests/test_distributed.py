@@ -245,7 +245,7 @@ def test_a_killed_and_resumed_two_rank_run_replays_the_uninterrupted_one_process
         for key in ("return/Hopper", "length/Hopper", "return/Wolf", "policy_loss", "value_loss", "approx_kl", "lr"):
             assert (a[key] is None) == (b[key] is None), key
             if a[key] is not None:
-                assert b[key] == pytest.approx(a[key], rel=1e-4, abs=1e-7), (a["iteration"], key)
+                assert b[key] == pytest.approx(a[key], rel=1e-5, abs=1e-7), (a["iteration"], key)
     p_one, p_two = load_checkpoint(one)["policy"], load_checkpoint(killed_and_resumed)["policy"]
     assert_close_tree(p_two, p_one, rtol=1e-4, atol=1e-5)
 

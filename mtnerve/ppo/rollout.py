@@ -26,6 +26,8 @@ class RolloutTimes:
     env_s: float = 0.0
     policy_s: float = 0.0
     episodes: list[Episode] = field(default_factory=list)
+    # (control step, body, env of the body) of each of ``episodes``: the order they finished in
+    episode_keys: list[tuple[int, int, int]] = field(default_factory=list)
 
 
 @dataclass(frozen=True)
@@ -113,6 +115,7 @@ def collect_rollout(
                 buffer.terminated[t, cols] = torch.from_numpy(term)
                 buffer.truncated[t, cols] = torch.from_numpy(trunc)
                 times.episodes += finished
+                times.episode_keys += [(t, i, j) for j in sorted(final_obs)]  # one episode per ended env, in env order
                 # Truncated (time limit) episodes are bootstrapped with V(final obs); rare, so one small forward.
                 boot = [j for j, o in final_obs.items() if trunc[j] and not term[j]]
                 if boot:
