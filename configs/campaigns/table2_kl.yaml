@@ -3,8 +3,9 @@
 # multi-task NerveNet of configs/campaigns/table2.yaml runs at a mean per-update KL of 0.026-0.036 from
 # 0.7M steps on (MLP Sharing: 0.010-0.014), so this run trains the same NerveNet, same seed and same
 # code, with `ppo.lr_schedule=kl_adaptive`, and is compared with table2's mt-nervenet-s0 at equal steps.
-# It is queued ahead of table2 while it runs:
-#   python tools/campaign.py run configs/campaigns/table2_kl.yaml configs/campaigns/table2.yaml --jobs 2
+# Finished (5M steps): it ended 5.5% below the linear schedule on the five-walker mean, so the shipped
+# configs stay as they are (docs/RESULTS.md). Rerun or continue it with
+#   python tools/campaign.py run configs/campaigns/table2_kl.yaml
 results_dir: results/table2_kl
 commit: 69e3fac21cc35eaa47bd614d20a48c49aede61c6  # table2's code
 runs:
