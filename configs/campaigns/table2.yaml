@@ -19,7 +19,7 @@ runs:
   - {name: mt-mlp-aggregation-s0, config: configs/mlp_aggregation_multitask.yaml, seed: 0, est_sps: 2000}
   - {name: st-nervenet-HalfHumanoid, config: configs/nervenet_single.yaml, seed: 0, overrides: ['env.walkers=[HalfHumanoid]'], est_sps: 397}
   - {name: st-nervenet-Hopper, config: configs/nervenet_single.yaml, seed: 0, overrides: ['env.walkers=[Hopper]'], est_sps: 397}
+  - {name: mt-nervenet-s1, config: configs/nervenet_multitask.yaml, seed: 1, est_sps: 404}
   - {name: st-nervenet-Horse, config: configs/nervenet_single.yaml, seed: 0, overrides: ['env.walkers=[Horse]'], est_sps: 397}
   - {name: st-nervenet-Ostrich, config: configs/nervenet_single.yaml, seed: 0, overrides: ['env.walkers=[Ostrich]'], est_sps: 397}
   - {name: st-nervenet-Wolf, config: configs/nervenet_single.yaml, seed: 0, overrides: ['env.walkers=[Wolf]'], est_sps: 397}
-  - {name: mt-nervenet-s1, config: configs/nervenet_multitask.yaml, seed: 1, est_sps: 404}
