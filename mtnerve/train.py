@@ -422,7 +422,7 @@ def collect(run: Run, steps: int) -> tuple[RolloutTimes, list[Episode]]:
     if share is None:
         return times, times.episodes
     # Every rank's episodes, in the order one process would have finished them (step, body, env).
-    mine = [(t, i, share.first + j, ep) for (t, i, j), ep in zip(times.episode_keys, times.episodes, strict=True)]
+    mine = [(step, i, share.first + j, ep) for (step, i, j), ep in zip(times.episode_keys, times.episodes, strict=True)]
     every = sorted((x for part in run.comm.gather_objects(mine) for x in part), key=lambda x: x[:3])
     return times, [ep for *_, ep in every]
 
