@@ -144,7 +144,8 @@ def paired(diffs: list[float]) -> tuple[float, float]:
 
 def print_paired(finals: dict, walkers: list[str], seeds: list[int], ranks: int) -> None:
     """Per walker, the seeds' paired difference: its mean, standard error and their ratio (about
-    ±2 or beyond is a difference that seed noise alone rarely makes; with few seeds, read it loosely)."""
+    ±2 or beyond is a difference that seed noise alone rarely makes; given from 3 seeds on, since
+    the spread of two differences says little, and to be read loosely with few seeds)."""
     print(
         f"\n| walker | mean Δ ({ranks} ranks − 1 process) | SE over {len(seeds)} seeds | mean Δ ÷ SE | Δ ÷ 1-process return |"
     )
@@ -156,7 +157,8 @@ def print_paired(finals: dict, walkers: list[str], seeds: list[int], ranks: int)
             continue
         mean, se = paired([dp - one for one, dp in pairs])
         base = sum(one for one, _ in pairs) / len(pairs)
-        print(f"| {w} | {mean:+.0f} | {se:.0f} | {mean / se:+.1f} | {100 * mean / base:+.0f}% |")
+        ratio = f"{mean / se:+.1f}" if len(pairs) >= 3 and se > 0 else "–"
+        print(f"| {w} | {mean:+.0f} | {se:.0f} | {ratio} | {100 * mean / base:+.0f}% |")
 
 
 def main(argv: list[str] | None = None) -> int:
