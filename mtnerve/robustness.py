@@ -20,10 +20,12 @@ folder computes only the missing cells. Cells run on ``workers`` processes (one 
 from __future__ import annotations
 
 import csv
+import functools
 import json
 import math
 import multiprocessing as mp
 import os
+import zlib
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -313,23 +315,30 @@ def study_ratios(rows: Sequence[dict]) -> dict[tuple[str, str], dict[str, float]
     return {k: {w: float(np.mean(v)) for w, v in ws.items()} for k, ws in acc.items()}
 
 
+def _bootstrap_means(row: dict, rng: np.random.Generator, resamples: int) -> np.ndarray:
+    """``(resamples,)`` means of a cell's episode returns, each over a draw of them with replacement."""
+    x = np.asarray(row["returns"], dtype=np.float64)
+    return x[rng.integers(0, len(x), size=(resamples, len(x)))].mean(axis=1)
+
+
 def study_ratio_se(cell_rows: Sequence[dict], resamples: int = 500, seed: int = 0) -> dict[tuple[str, str], float]:
     """``{(label, kind): bootstrap standard error of the walkers' average study ratio}``, the spread the
     finite number of episodes per cell leaves in the Table 3 figure: each resample redraws every cell's
     episode returns with replacement (the unperturbed cell included) and recomputes the average over
     walkers of the mean ratio over the study's levels. Walkers whose unperturbed return is not positive
-    are left out, as in :func:`study_ratios`."""
-    labels = checkpoint_labels([(r["checkpoint"], r["model"]) for r in cell_rows])
+    are left out, as in :func:`study_ratios`. Each (checkpoint, kind) draws from its own generator,
+    seeded by ``seed``, its label and the kind, so its figure does not change with the other sweeps
+    beside it."""
+    models = {r["checkpoint"]: r["model"] for r in cell_rows}
+    labels = checkpoint_labels(list(models.items()))
     by = {(r["checkpoint"], r["walker"], round(r["mass"], 6), round(r["strength"], 6)): r for r in cell_rows}
-    rng = np.random.default_rng(seed)
-
-    def draw(row: dict) -> np.ndarray:  # (resamples,) bootstrap means of the cell's episode returns
-        x = np.asarray(row["returns"], dtype=np.float64)
-        return x[rng.integers(0, len(x), size=(resamples, len(x)))].mean(axis=1)
 
     out: dict[tuple[str, str], float] = {}
-    for ckpt in sorted({r["checkpoint"] for r in cell_rows}):
+    for ckpt in sorted(models):
         for kind in KINDS:
+            key = f"{_label(ckpt, models[ckpt])}/{kind}"  # "model (run)/kind": the same whatever else is swept
+            rng = np.random.default_rng([seed, zlib.crc32(key.encode())])
+            draw = functools.partial(_bootstrap_means, rng=rng, resamples=resamples)
             per_walker = []
             for walker in sorted({r["walker"] for r in cell_rows if r["checkpoint"] == ckpt}):
                 base = by.get((ckpt, walker, 1.0, 1.0))

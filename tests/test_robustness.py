@@ -151,3 +151,14 @@ def test_the_study_ratios_standard_error_falls_with_the_square_root_of_the_episo
     assert few.keys() == many.keys() and len(few) == 2
     for key in few:
         assert 0.01 < few[key] < 0.2 and 0.4 < many[key] / few[key] < 0.6
+
+
+def test_a_sweeps_standard_error_does_not_change_with_the_other_sweeps_beside_it():
+    from mtnerve.robustness import study_ratio_se
+
+    alone = study_ratio_se(_synthetic_cells(1))
+    other = [{**r, "checkpoint": "/a/other/ckpt.pt", "model": "mlp_sharing"} for r in _synthetic_cells(1)]
+    together = study_ratio_se(other + _synthetic_cells(1))  # the other checkpoint sorts first
+    assert len(together) == 2 * len(alone)
+    for key, value in alone.items():
+        assert together[key] == value
