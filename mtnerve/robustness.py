@@ -20,7 +20,6 @@ folder computes only the missing cells. Cells run on ``workers`` processes (one 
 from __future__ import annotations
 
 import csv
-import functools
 import json
 import math
 import multiprocessing as mp
@@ -338,7 +337,6 @@ def study_ratio_se(cell_rows: Sequence[dict], resamples: int = 500, seed: int = 
         for kind in KINDS:
             key = f"{_label(ckpt, models[ckpt])}/{kind}"  # "model (run)/kind": the same whatever else is swept
             rng = np.random.default_rng([seed, zlib.crc32(key.encode())])
-            draw = functools.partial(_bootstrap_means, rng=rng, resamples=resamples)
             per_walker = []
             for walker in sorted({r["walker"] for r in cell_rows if r["checkpoint"] == ckpt}):
                 base = by.get((ckpt, walker, 1.0, 1.0))
@@ -346,8 +344,8 @@ def study_ratio_se(cell_rows: Sequence[dict], resamples: int = 500, seed: int = 
                 cells = [by.get((ckpt, walker, f, 1.0) if kind == "mass" else (ckpt, walker, 1.0, f)) for f in levels]
                 if base is None or base["mean"] <= 0 or not levels or any(c is None for c in cells):
                     continue
-                b = np.maximum(draw(base), 1e-9)
-                per_walker.append(np.mean([draw(c) / b for c in cells], axis=0))
+                b = np.maximum(_bootstrap_means(base, rng, resamples), 1e-9)
+                per_walker.append(np.mean([_bootstrap_means(c, rng, resamples) / b for c in cells], axis=0))
             if per_walker:
                 out[(labels[ckpt], kind)] = float(np.std(np.mean(per_walker, axis=0), ddof=1))
     return out

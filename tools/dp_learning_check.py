@@ -27,6 +27,7 @@ import argparse
 import json
 import math
 import os
+import statistics
 import subprocess
 import sys
 from pathlib import Path
@@ -134,12 +135,10 @@ def plot(dirs: dict[tuple[int, int], Path], seeds: list[int], ranks: int, out: P
 def paired(diffs: list[float]) -> tuple[float, float]:
     """Mean and standard error over seeds of the K-rank minus one-process differences of one walker
     (SE NaN with fewer than two seeds)."""
-    n = len(diffs)
-    mean = sum(diffs) / n
-    if n < 2:
+    mean = statistics.fmean(diffs)
+    if len(diffs) < 2:
         return mean, math.nan
-    var = sum((d - mean) ** 2 for d in diffs) / (n - 1)
-    return mean, math.sqrt(var / n)
+    return mean, statistics.stdev(diffs) / math.sqrt(len(diffs))
 
 
 def print_paired(finals: dict, walkers: list[str], seeds: list[int], ranks: int) -> None:
