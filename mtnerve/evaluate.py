@@ -15,6 +15,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -24,6 +25,7 @@ import torch
 
 from mtnerve.config import ConfigError, check_env_options, parse_override
 from mtnerve.inference import LoadedPolicy, UnsupportedBodyError, load_policy
+from mtnerve.morphology import MorphologyError
 from mtnerve.walkers import TerminationRule
 
 __all__ = ["EvalError", "EvalResult", "add_eval_arguments", "evaluate", "make_eval_env", "run_eval"]
@@ -45,6 +47,7 @@ class EvalResult:
     mass_scale: float = 1.0
     strength_scale: float = 1.0
     deterministic: bool = True
+    mass_bodies: list[str] | None = None  # the bodies mass_scale applied to (None: all)
     checkpoint: str = ""
     model: str = ""
     dt: float = 0.0  # seconds per control step of the env
@@ -83,11 +86,15 @@ class EvalResult:
                  std_length=self.std_length, mean_distance=self.mean_distance, std_distance=self.std_distance)  # fmt: skip
         return d
 
+    @property
+    def _mass_where(self) -> str:
+        return "" if self.mass_bodies is None else f" on {', '.join(self.mass_bodies)}"
+
     def summary(self) -> str:
         n = len(self.returns)
         mode = "deterministic" if self.deterministic else "stochastic"
         return "\n".join([
-            f"env: {self.env} (mass x{self.mass_scale:g}, strength x{self.strength_scale:g}); "
+            f"env: {self.env} (mass x{self.mass_scale:g}{self._mass_where}, strength x{self.strength_scale:g}); "
             f"{n} episode{'s' if n != 1 else ''}, seed{'s' if n != 1 else ''} "
             f"{self.seeds[0]}{f'..{self.seeds[-1]}' if n != 1 else ''}, {mode} actions",
             f"return:   {self.mean_return:10.2f} ± {self.std_return:.2f}",
@@ -107,6 +114,7 @@ def make_eval_env(
     *,
     mass_scale: float = 1.0,
     strength_scale: float = 1.0,
+    mass_bodies: Sequence[str] | None = None,
     env_options: dict | None = None,
     **kwargs,
 ) -> gym.Env:
@@ -114,7 +122,8 @@ def make_eval_env(
 
     The run's ``env.env_kwargs`` (e.g. a control cost) and the ``env.body_kwargs`` of the body of this
     name (a walker's, or the MJCF file's stem) apply as in training, except the scales, which are this
-    call's; ``env_options`` (``mtnerve eval --env-option``) go over both. Raises :class:`EvalError` for an unknown id or an env that is not an mtnerve walker
+    call's (``mass_bodies``: the bodies ``mass_scale`` applies to, None for all); ``env_options``
+    (``mtnerve eval --env-option``) go over both. Raises :class:`EvalError` for an unknown id or an env that is not an mtnerve walker
     env, :class:`~mtnerve.morphology.MorphologyError` for an MJCF body mtnerve cannot read, and
     :class:`UnsupportedBodyError` for a body the model cannot drive.
     """
@@ -126,11 +135,14 @@ def make_eval_env(
         name = Path(xml_file).stem
     else:
         name = (gym.registry[env_id].kwargs or {}).get("walker", "") if env_id in gym.registry else ""
-    opts = {k: v for k, v in policy.config.env.options(name).items() if k not in ("mass_scale", "strength_scale")}
+    scales = ("mass_scale", "mass_bodies", "strength_scale")
+    opts = {k: v for k, v in policy.config.env.options(name).items() if k not in scales}
     if env_options:
         check_env_options(env_options, "--env-option")
         opts.update(env_options)
     opts.update(mass_scale=mass_scale, strength_scale=strength_scale, body_nodes=policy.config.model.body_nodes)
+    if mass_bodies is not None:
+        opts["mass_bodies"] = list(mass_bodies)
     opts.update(kwargs)
     if xml_file is not None:
         if not Path(xml_file).is_file():
@@ -150,7 +162,12 @@ def make_eval_env(
             f"{env_id!r} is not an mtnerve walker env (its observations carry no body graph); "
             "evaluate its MJCF file with --xml PATH instead"
         )
-    env = gym.make(env_id, disable_env_checker=True, **opts)
+    try:
+        env = gym.make(env_id, disable_env_checker=True, **opts)
+    except MorphologyError:
+        raise
+    except ValueError as exc:  # an option the body refuses, e.g. mass_bodies naming no body of it
+        raise EvalError(f"{env_id}: {exc}") from exc
     try:
         policy.check(env.unwrapped.morphology)
     except UnsupportedBodyError:
@@ -202,6 +219,7 @@ def evaluate(
     seed: int = 0,
     mass_scale: float = 1.0,
     strength_scale: float = 1.0,
+    mass_bodies: Sequence[str] | None = None,
     deterministic: bool = True,
     max_steps: int | None = None,
     env_options: dict | None = None,
@@ -217,8 +235,9 @@ def evaluate(
     if not isinstance(policy, LoadedPolicy):
         policy = load_policy(policy)
     env = make_eval_env(
-        policy, env_id, xml_file, mass_scale=mass_scale, strength_scale=strength_scale, env_options=env_options
-    )
+        policy, env_id, xml_file, mass_scale=mass_scale, strength_scale=strength_scale, mass_bodies=mass_bodies,
+        env_options=env_options,
+    )  # fmt: skip
     gen = None if deterministic else torch.Generator().manual_seed(seed)
     returns, lengths, distances = [], [], []
     try:
@@ -238,6 +257,7 @@ def evaluate(
         mass_scale=mass_scale,
         strength_scale=strength_scale,
         deterministic=deterministic,
+        mass_bodies=None if mass_bodies is None else list(mass_bodies),
         checkpoint=policy.path,
         model=policy.model_kind,
         dt=float(env.unwrapped.dt),
@@ -269,6 +289,7 @@ def add_eval_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentPars
     parser.add_argument("--episodes", type=_count, default=5, help="episodes to run (default 5)")
     parser.add_argument("--seed", type=int, default=0, help="episode i resets with seed S+i (default 0)")
     parser.add_argument("--mass-scale", type=_positive, default=1.0, help="multiply every body's mass and inertia")
+    parser.add_argument("--mass-bodies", nargs="+", metavar="BODY", help="scale only these bodies' mass (e.g. torso)")
     parser.add_argument("--strength-scale", type=_positive, default=1.0, help="multiply every actuator's gear")
     parser.add_argument("--stochastic", action="store_true", help="sample actions instead of the Gaussian mean")
     parser.add_argument("--max-steps", type=_count, help="cut episodes after this many steps (default: env limit)")
@@ -303,7 +324,6 @@ def run_eval(args: argparse.Namespace) -> int:
     """``mtnerve eval``: print mean ± std return, length and distance. 0 on success, 2 (message on
     stderr, no traceback) for a checkpoint, env or body that cannot be used."""
     from mtnerve.checkpoint import CheckpointError
-    from mtnerve.morphology import MorphologyError
 
     threads = torch.get_num_threads()
     torch.set_num_threads(1)  # tiny networks, one observation per forward: more threads only contend
@@ -317,6 +337,7 @@ def run_eval(args: argparse.Namespace) -> int:
             episodes=args.episodes,
             seed=args.seed,
             mass_scale=args.mass_scale,
+            mass_bodies=args.mass_bodies,
             strength_scale=args.strength_scale,
             deterministic=not args.stochastic,
             max_steps=args.max_steps,

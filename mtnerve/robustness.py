@@ -5,12 +5,17 @@ factor (:data:`STUDY_LEVELS`, the original study's five levels per walker turned
 symmetric grid), with fixed seeds and deterministic actions, and reports each return as a ratio to
 the unperturbed body's return.
 
-How our perturbation differs from the study's: the study changed the *density* of particular parts
-(the whole Hopper and HalfHumanoid, but only the torso of the cheetah-like Horse and Wolf and of the
-Ostrich) and the gear of the actuators; we multiply the mass and inertia of the *whole* body
-(``WalkerEnv(mass_scale=...)``) and every actuator's gear (``strength_scale``) by the factor. The
-factors are the study's levels divided by the original value, so e.g. "Horse torso density 500 → 600"
-becomes "whole Horse mass × 1.2", which is a larger change of total mass than the study made.
+Three kinds of perturbation, each at the study's levels divided by the original value:
+
+- ``mass``: the study's own: the *density* of the parts it changed (the whole Hopper and
+  HalfHumanoid, only the torso of the cheetah-like Horse and Wolf and of the Ostrich:
+  :data:`STUDY_MASS_BODIES`). With the geometry fixed that is the parts' mass and inertia times the
+  factor (``WalkerEnv(mass_scale=..., mass_bodies=...)``), so "Horse torso density 500 → 600" is
+  "Horse torso mass × 1.2".
+- ``strength``: every actuator's gear times the factor (``strength_scale``), as the study.
+- ``body_mass``: the mass and inertia of the *whole* body times the factor, a harsher test than the
+  study's on Horse, Wolf and Ostrich (the same as ``mass`` on Hopper and HalfHumanoid, whose cells
+  are shared).
 
 Each finished cell (checkpoint, walker, mass factor, strength factor, episodes, seed) is appended
 to ``cells.jsonl`` in the output folder and flushed, so an interrupted sweep rerun with the same
@@ -31,7 +36,7 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["DEFAULT_GRID", "STUDY_LEVELS", "SweepResult", "factors_for", "run_sweep"]
+__all__ = ["DEFAULT_GRID", "KINDS", "STUDY_LEVELS", "STUDY_MASS_BODIES", "SweepResult", "factors_for", "run_sweep"]
 
 # The original study's five levels per walker, as (original value, levels) of the perturbed quantity.
 _STUDY_RAW: dict[str, dict[str, tuple[float, tuple[float, ...]]]] = {
@@ -45,19 +50,32 @@ STUDY_LEVELS: dict[str, dict[str, tuple[float, ...]]] = {
     w: {kind: tuple(round(v / base, 6) for v in levels) for kind, (base, levels) in kinds.items()}
     for w, kinds in _STUDY_RAW.items()
 }
+# The bodies whose density the study changed (absent: the whole body).
+STUDY_MASS_BODIES: dict[str, tuple[str, ...]] = {"Horse": ("torso",), "Wolf": ("torso",), "Ostrich": ("torso",)}
 DEFAULT_GRID: tuple[float, ...] = (0.5, 0.75, 1.0, 1.25, 1.5)
-KINDS = ("mass", "strength")
+KINDS = ("mass", "strength", "body_mass")
+KIND_TITLES = {"mass": "mass (the study's parts)", "strength": "strength", "body_mass": "whole-body mass"}
 CELLS_FILE = "cells.jsonl"
 
 # Table 3 of the NerveNet paper (perturbed ÷ original, averaged over the five walkers), for the summary.
 PAPER_TABLE3 = {"mlp": {"mass": 0.6037, "strength": 0.2499}, "nervenet": {"mass": 0.8573, "strength": 0.3682}}
 
 
+def study_levels(walker: str, kind: str) -> tuple[float, ...]:
+    """The study's five factors of ``walker`` for ``kind`` (``body_mass`` takes the mass levels); () if none."""
+    return STUDY_LEVELS.get(walker, {}).get("mass" if kind == "body_mass" else kind, ())
+
+
+def mass_bodies_for(walker: str, kind: str) -> tuple[str, ...] | None:
+    """The bodies a ``kind`` cell of ``walker`` scales the mass of (None: every body, or no mass change)."""
+    return STUDY_MASS_BODIES.get(walker) if kind == "mass" else None
+
+
 def factors_for(walker: str, kind: str, grid: Sequence[float] = DEFAULT_GRID, study: bool = True) -> list[float]:
-    """The sorted factors swept for ``walker`` and ``kind`` ("mass"/"strength"), always including 1.0."""
+    """The sorted factors swept for ``walker`` and ``kind`` (one of :data:`KINDS`), always including 1.0."""
     fs = set(round(float(f), 6) for f in grid) | {1.0}
-    if study and walker in STUDY_LEVELS:
-        fs |= set(STUDY_LEVELS[walker][kind])
+    if study:
+        fs |= set(study_levels(walker, kind))
     return sorted(fs)
 
 
@@ -73,16 +91,29 @@ class Cell:
     episodes: int
     seed: int
     max_steps: int | None = None
+    mass_bodies: tuple[str, ...] | None = None  # the bodies ``mass`` applies to (None: all)
 
     @property
     def key(self) -> tuple:
         return (self.checkpoint, self.walker, round(self.mass, 6), round(self.strength, 6), self.episodes, self.seed,
-                self.max_steps)  # fmt: skip
+                self.max_steps, _bodies_key(self.mass_bodies, self.mass))  # fmt: skip
+
+
+def _bodies_key(bodies, mass: float) -> tuple[str, ...] | None:
+    """Where a mass factor applies, as a key: None for the whole body, and for a cell whose mass is unchanged."""
+    return None if bodies is None or round(mass, 6) == 1.0 else tuple(bodies)
 
 
 def _cell_key(row: dict) -> tuple:
+    """A cells.jsonl row's key (a row without ``mass_bodies``, from before the field, scaled the whole body)."""
     return (row["checkpoint"], row["walker"], round(row["mass"], 6), round(row["strength"], 6), row["episodes"],
-            row["seed"], row.get("max_steps"))  # fmt: skip
+            row["seed"], row.get("max_steps"), _bodies_key(row.get("mass_bodies"), row["mass"]))  # fmt: skip
+
+
+def _place(row: dict) -> tuple:
+    """``(checkpoint, walker, mass, strength, mass bodies)``: a row's place in the sweep, settings aside."""
+    m = round(row["mass"], 6)
+    return (row["checkpoint"], row["walker"], m, round(row["strength"], 6), _bodies_key(row.get("mass_bodies"), m))
 
 
 def read_cells(path: Path) -> dict[tuple, dict]:
@@ -137,10 +168,12 @@ def _run_cell(cell: Cell) -> dict:
     policy = _POLICIES.get(cell.checkpoint)
     if policy is None:
         policy = _POLICIES[cell.checkpoint] = load_policy(cell.checkpoint)
+    bodies = _bodies_key(cell.mass_bodies, cell.mass)
     r = evaluate(policy, env_id(cell.walker), episodes=cell.episodes, seed=cell.seed, mass_scale=cell.mass,
-                 strength_scale=cell.strength, max_steps=cell.max_steps)  # fmt: skip
+                 mass_bodies=bodies, strength_scale=cell.strength, max_steps=cell.max_steps)  # fmt: skip
     return {
         "checkpoint": cell.checkpoint, "model": policy.model_kind, "walker": cell.walker, "mass": cell.mass,
+        "mass_bodies": None if bodies is None else list(bodies),
         "strength": cell.strength, "episodes": cell.episodes, "seed": cell.seed, "max_steps": cell.max_steps,
         "mean": r.mean_return, "std": r.std_return, "returns": r.returns, "lengths": r.lengths,
         "distances": r.distances,
@@ -224,10 +257,15 @@ def run_sweep(
     cells: list[Cell] = []
     for ckpt, _, ws in resolved:
         for w in ws:
-            pairs = {(1.0, 1.0)}
-            pairs |= {(f, 1.0) for f in factors_for(w, "mass", grid, study)}
-            pairs |= {(1.0, f) for f in factors_for(w, "strength", grid, study)}
-            cells += [Cell(ckpt, w, m, s, episodes, seed, max_steps) for m, s in sorted(pairs)]
+            places = {(1.0, 1.0, None)}
+            for kind in ("mass", "body_mass"):
+                bodies = mass_bodies_for(w, kind)
+                places |= {(f, 1.0, _bodies_key(bodies, f)) for f in factors_for(w, kind, grid, study)}
+            places |= {(1.0, f, None) for f in factors_for(w, "strength", grid, study)}
+            cells += [
+                Cell(ckpt, w, m, s, episodes, seed, max_steps, b)
+                for m, s, b in sorted(places, key=lambda p: (p[0], p[1], p[2] or ()))
+            ]
 
     path = out / CELLS_FILE
     done = read_cells(path)
@@ -271,20 +309,25 @@ def run_sweep(
 def results_table(cell_rows: Sequence[dict], grid: Sequence[float] = DEFAULT_GRID, study: bool = True) -> list[dict]:
     """One row per (checkpoint, walker, kind, factor) with the mean, std, and ratio to factor 1.0's mean.
 
-    The ratio is NaN where the unperturbed mean return is not positive (a ratio of it means nothing)."""
-    by = {(r["checkpoint"], r["walker"], round(r["mass"], 6), round(r["strength"], 6)): r for r in cell_rows}
+    A cell belongs to every kind whose perturbation it is (Hopper's whole-body mass cells to ``mass``
+    and ``body_mass``; the unperturbed cell to all three). The ratio is NaN where the unperturbed mean
+    return is not positive (a ratio of it means nothing)."""
+    by = {_place(r): r for r in cell_rows}
     labels = checkpoint_labels([(r["checkpoint"], r["model"]) for r in cell_rows])
     rows = []
-    for (ckpt, walker, m, s), r in by.items():
-        if (m, s) != (1.0, 1.0) and m != 1.0 and s != 1.0:
+    for (ckpt, walker, m, s, bodies), r in by.items():
+        if m != 1.0 and s != 1.0:
             continue
-        base = by.get((ckpt, walker, 1.0, 1.0))
+        base = by.get((ckpt, walker, 1.0, 1.0, None))
         ratio = r["mean"] / base["mean"] if base is not None and base["mean"] > 0 else math.nan
-        kinds = (
-            [("mass", m), ("strength", s)] if (m, s) == (1.0, 1.0) else [("mass", m)] if s == 1.0 else [("strength", s)]
-        )
+        if (m, s) == (1.0, 1.0):
+            kinds = [(k, 1.0) for k in KINDS]
+        elif s == 1.0:
+            kinds = [(k, m) for k in ("mass", "body_mass") if mass_bodies_for(walker, k) == bodies]
+        else:
+            kinds = [("strength", s)]
         for kind, factor in kinds:
-            levels = STUDY_LEVELS.get(walker, {}).get(kind, ())
+            levels = study_levels(walker, kind)
             in_study = study and factor in levels
             in_grid = factor in {round(g, 6) for g in grid} or factor == 1.0
             rows.append({
@@ -330,7 +373,7 @@ def study_ratio_se(cell_rows: Sequence[dict], resamples: int = 500, seed: int = 
     beside it."""
     models = {r["checkpoint"]: r["model"] for r in cell_rows}
     labels = checkpoint_labels(list(models.items()))
-    by = {(r["checkpoint"], r["walker"], round(r["mass"], 6), round(r["strength"], 6)): r for r in cell_rows}
+    by = {_place(r): r for r in cell_rows}
 
     out: dict[tuple[str, str], float] = {}
     for ckpt in sorted(models):
@@ -339,9 +382,11 @@ def study_ratio_se(cell_rows: Sequence[dict], resamples: int = 500, seed: int = 
             rng = np.random.default_rng([seed, zlib.crc32(key.encode())])
             per_walker = []
             for walker in sorted({r["walker"] for r in cell_rows if r["checkpoint"] == ckpt}):
-                base = by.get((ckpt, walker, 1.0, 1.0))
-                levels = STUDY_LEVELS.get(walker, {}).get(kind, ())
-                cells = [by.get((ckpt, walker, f, 1.0) if kind == "mass" else (ckpt, walker, 1.0, f)) for f in levels]
+                base = by.get((ckpt, walker, 1.0, 1.0, None))
+                levels = study_levels(walker, kind)
+                bodies = mass_bodies_for(walker, kind)
+                cells = [by.get((ckpt, walker, 1.0, f, None) if kind == "strength" else
+                                (ckpt, walker, f, 1.0, _bodies_key(bodies, f))) for f in levels]  # fmt: skip
                 if base is None or base["mean"] <= 0 or not levels or any(c is None for c in cells):
                     continue
                 b = np.maximum(_bootstrap_means(base, rng, resamples), 1e-9)
@@ -367,15 +412,16 @@ def summary_markdown(
         "",
         f"Perturbed ÷ unperturbed mean return, averaged over the original study's five levels per walker "
         f"({episodes} deterministic episodes per cell, seeds {seed}..{seed + episodes - 1}). "
-        "We scale the whole body's mass (the study scaled the density of particular parts: the torso of "
-        "Horse, Wolf and Ostrich) and every actuator's gear. `results.csv` has every factor, including the "
-        "symmetric grid; `robustness.png` plots them.",
+        "*mass* scales the density of the parts the study changed (the whole Hopper and HalfHumanoid, the "
+        "torso of Horse, Wolf and Ostrich), *strength* every actuator's gear, and *body_mass* the whole "
+        "body's mass, a harsher test than the study's on Horse, Wolf and Ostrich. `results.csv` has every "
+        "factor, including the symmetric grid; `robustness.png` plots them.",
         "",
     ]
     if max_steps is not None:
         lines += [f"**Episodes cut at {max_steps} steps** (`--max-steps`): a quick look, not the study's measure.", ""]
     for kind in KINDS:
-        lines += [f"## {kind}", "", "| model | " + " | ".join(walkers) + " | average |",
+        lines += [f"## {KIND_TITLES[kind]}", "", "| model | " + " | ".join(walkers) + " | average |",
                   "|---" * (len(walkers) + 2) + "|"]  # fmt: skip
         for (label, k), ws in sorted(table.items()):
             if k != kind:
@@ -384,8 +430,11 @@ def summary_markdown(
             avg = float(np.nanmean(vals)) if any(not math.isnan(v) for v in vals) else math.nan
             err = f" ± {100 * se[(label, k)]:.1f}" if se and (label, k) in se else ""
             lines.append(f"| {label} | " + " | ".join(_pct(v) for v in vals) + f" | {_pct(avg)}{err} |")
-        paper = ", ".join(f"{m} {_pct(v[kind])}" for m, v in PAPER_TABLE3.items())
-        lines += ["", f"NerveNet paper, Table 3 ({kind}, average over five walkers): {paper}.", ""]
+        if kind in PAPER_TABLE3["mlp"]:
+            paper = ", ".join(f"{m} {_pct(v[kind])}" for m, v in PAPER_TABLE3.items())
+            lines += ["", f"NerveNet paper, Table 3 ({kind}, average over five walkers): {paper}.", ""]
+        else:
+            lines += ["", "The paper has no whole-body figure.", ""]
         if se:
             lines[-1:-1] = ["", "± : the bootstrap standard error of the average over the episodes per cell "
                             "(every cell's episodes redrawn 500 times), in percentage points.", ""]  # fmt: skip
@@ -393,8 +442,10 @@ def summary_markdown(
     for w in walkers:
         lv = STUDY_LEVELS.get(w)
         if lv:
+            where = " of the torso" if w in STUDY_MASS_BODIES else ""
             lines.append(
-                f"- {w}: mass {', '.join(f'{f:g}' for f in lv['mass'])}; strength {', '.join(f'{f:g}' for f in lv['strength'])}"
+                f"- {w}: mass{where} {', '.join(f'{f:g}' for f in lv['mass'])}; "
+                f"strength {', '.join(f'{f:g}' for f in lv['strength'])}"
             )
     lines.append("")
     nan = sorted({(r["label"], r["walker"]) for r in rows if math.isnan(r["ratio"])})
@@ -412,7 +463,7 @@ def _pct(v: float) -> str:
 
 # ---------------------------------------------------------------------- plot
 def plot_sweep(rows: Sequence[dict], path: Path) -> None:
-    """Ratio against factor: a row per kind (mass, strength), a panel per walker, a line per checkpoint.
+    """Ratio against factor: a row per kind swept, a panel per walker, a line per checkpoint.
     Filled markers are the study's levels, open ones the symmetric grid."""
     import matplotlib
 
@@ -422,9 +473,12 @@ def plot_sweep(rows: Sequence[dict], path: Path) -> None:
 
     walkers = sorted({r["walker"] for r in rows})
     labels = sorted({r["label"] for r in rows})
-    fig, axes = plt.subplots(len(KINDS), len(walkers), figsize=(3.2 * len(walkers), 5.6), squeeze=False, sharey=True)
+    kinds = [k for k in KINDS if any(r["kind"] == k and r["factor"] != 1.0 for r in rows)]
+    fig, axes = plt.subplots(
+        len(kinds), len(walkers), figsize=(3.2 * len(walkers), 2.8 * len(kinds)), squeeze=False, sharey=True
+    )
     colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
-    for i, kind in enumerate(KINDS):
+    for i, kind in enumerate(kinds):
         for j, w in enumerate(walkers):
             ax = axes[i][j]
             ax.axhline(1.0, color="0.7", lw=0.8)
@@ -440,7 +494,7 @@ def plot_sweep(rows: Sequence[dict], path: Path) -> None:
                 gr = [p for p in pts if "study" not in p[2]]
                 ax.plot([p[0] for p in st], [p[1] for p in st], "o", color=c, ms=5)
                 ax.plot([p[0] for p in gr], [p[1] for p in gr], "o", mfc="white", color=c, ms=5)
-            ax.set_title(f"{w}: {kind}", fontsize=10)
+            ax.set_title(f"{w}: {KIND_TITLES[kind]}", fontsize=10)
             ax.set_xlabel(f"{kind} factor")
             if j == 0:
                 ax.set_ylabel("return ÷ unperturbed")

@@ -108,6 +108,24 @@ def test_mass_and_strength_scale_edit_the_model(walker):
     assert not np.allclose(final[0], final[1])
 
 
+def test_mass_bodies_scale_those_bodies_alone():
+    """The study's Horse perturbation: the torso's mass and inertia times the factor, the legs unchanged."""
+    base = WalkerEnv("Horse")
+    heavy = WalkerEnv("Horse", mass_scale=1.6, mass_bodies=["torso"])
+    torso = base.model.body("torso").id
+    others = [i for i in range(base.model.nbody) if i != torso]
+    assert heavy.model.body_mass[torso] == pytest.approx(1.6 * base.model.body_mass[torso])
+    np.testing.assert_allclose(heavy.model.body_inertia[torso], 1.6 * base.model.body_inertia[torso])
+    np.testing.assert_array_equal(heavy.model.body_mass[others], base.model.body_mass[others])
+    assert heavy.total_mass() - base.total_mass() == pytest.approx(0.6 * base.model.body_mass[torso])
+    with pytest.raises(ValueError, match=r"Horse has no body \['head'\]; its bodies are \['torso'"):
+        WalkerEnv("Horse", mass_scale=1.2, mass_bodies=["head"])
+    with pytest.raises(ValueError, match="mass_bodies is empty"):
+        WalkerEnv("Horse", mass_bodies=[])
+    with pytest.raises(ValueError, match="must be a list of body names"):
+        WalkerEnv("Horse", mass_bodies="torso")
+
+
 def test_bad_scales_and_walkers_are_refused():
     for bad in (0.0, float("inf"), float("nan")):
         with pytest.raises(ValueError, match="mass_scale and strength_scale must be positive and finite"):

@@ -91,6 +91,15 @@ def test_mass_and_strength_scales_reach_the_environment(nervenet_run):
     env = make_eval_env(policy, "mtnerve/Walker-Hopper-v0", mass_scale=0.8, strength_scale=1.5)
     assert env.unwrapped.total_mass() == pytest.approx(0.8 * base.unwrapped.total_mass())
     assert env.unwrapped.model.actuator_gear[:, 0] == pytest.approx(1.5 * base.unwrapped.model.actuator_gear[:, 0])
+    torso = make_eval_env(policy, "mtnerve/Walker-Hopper-v0", mass_scale=2.0, mass_bodies=["torso"]).unwrapped
+    added = torso.total_mass() - base.unwrapped.total_mass()
+    assert added == pytest.approx(base.unwrapped.model.body("torso").mass[0])
+
+
+def test_eval_says_which_bodies_a_mass_scale_changed(nervenet_run, capsys):
+    args = ["--checkpoint", str(nervenet_run), "--env", "mtnerve/Walker-Hopper-v0", "--episodes", "1"]
+    assert run_eval(eval_args(*args, "--max-steps", "5", "--mass-scale", "1.5", "--mass-bodies", "torso")) == 0
+    assert "(mass x1.5 on torso, strength x1)" in capsys.readouterr().out
 
 
 @pytest.mark.parametrize("xml", ["half_cheetah.xml", "walker2d_v5.xml"])
@@ -138,6 +147,7 @@ def _corrupt(run: Path, tmp_path: Path) -> str:
         ("missing_xml", "no such MJCF file"),
         ("generic_without_xml", "needs a body"),
         ("mlp_foreign", "cannot drive body 'walker2d_v5'"),
+        ("mass_bodies", "has no body ['tail']"),
     ],
 )
 def test_eval_fails_clearly_with_exit_code_2(case, message, nervenet_run, mlp_run, tmp_path, capsys):
@@ -158,6 +168,8 @@ def test_eval_fails_clearly_with_exit_code_2(case, message, nervenet_run, mlp_ru
         target = ["--env", "mtnerve/Walker-v0"]
     elif case == "mlp_foreign":
         ckpt, target = str(mlp_run), ["--xml", str(ASSETS / "walker2d_v5.xml")]
+    elif case == "mass_bodies":
+        target += ["--mass-scale", "1.2", "--mass-bodies", "tail"]
     assert run_eval(eval_args("--checkpoint", ckpt, *target)) == 2
     err = capsys.readouterr().err
     assert err.startswith("mtnerve eval: error:") and message in err and "Traceback" not in err

@@ -44,7 +44,7 @@ def test_sweep_writes_tables_and_ratio_at_factor_one_is_one(ckpt, tmp_path):
     rows = read_csv(tmp_path / "results.csv")
     assert list(rows[0])[:8] == ["checkpoint", "model", "walker", "kind", "factor", "mean", "std", "ratio"]
     ones = [r for r in rows if float(r["factor"]) == 1.0]
-    assert {r["kind"] for r in ones} == {"mass", "strength"}
+    assert {r["kind"] for r in ones} == {"mass", "strength", "body_mass"}
     assert all(float(r["ratio"]) == 1.0 for r in ones)
     assert {float(r["factor"]) for r in rows if r["kind"] == "mass"} == set(
         factors_for("Hopper", "mass", (0.5, 1.0, 1.5))
@@ -105,7 +105,7 @@ def test_two_checkpoints_of_one_run_stay_apart_in_the_summary(ckpt, tmp_path):
     labels = {r["label"] for r in res.rows}
     assert labels == {"nervenet (run, ckpt_0000000)", f"nervenet (run, {last.stem})"}
     summary = (tmp_path / "sweep" / "summary.md").read_text()
-    assert all(summary.count(f"| {label} |") == 2 for label in labels)  # a row in the mass and the strength table
+    assert all(summary.count(f"| {label} |") == 3 for label in labels)  # a row in each kind's table
 
 
 def test_a_walker_a_checkpoint_cannot_drive_is_refused_before_any_cell(tmp_path):
@@ -148,7 +148,7 @@ def test_the_study_ratios_standard_error_falls_with_the_square_root_of_the_episo
         r["returns"] = [r["mean"]] * 5
     assert max(study_ratio_se(flat).values()) < 1e-12
     few, many = study_ratio_se(_synthetic_cells(1)), study_ratio_se(_synthetic_cells(4))
-    assert few.keys() == many.keys() and len(few) == 2
+    assert few.keys() == many.keys() and len(few) == 3  # Hopper's body_mass is its mass: the same cells
     for key in few:
         assert 0.01 < few[key] < 0.2 and 0.4 < many[key] / few[key] < 0.6
 
@@ -162,3 +162,32 @@ def test_a_sweeps_standard_error_does_not_change_with_the_other_sweeps_beside_it
     assert len(together) == 2 * len(alone)
     for key, value in alone.items():
         assert together[key] == value
+
+
+def test_the_study_scales_the_torso_of_horse_and_the_whole_hopper(ckpt, tmp_path):
+    """``mass`` is the study's perturbation (Horse: its torso; Hopper: the whole body), ``body_mass`` the
+    whole body: on Hopper the two kinds are the same cells, on Horse different ones, and the Horse
+    cells ran on the bodies they name."""
+    res = run_sweep([ckpt], tmp_path, walkers=["Hopper", "Horse"], workers=1, **SMALL)
+    by = {(r["walker"], r["kind"], r["factor"]): r["mean"] for r in res.rows}
+    hopper = [c for c in res.computed if c.walker == "Hopper"]
+    assert all(c.mass_bodies is None for c in hopper)
+    for f in factors_for("Hopper", "mass", SMALL["grid"]):
+        assert by[("Hopper", "mass", f)] == by[("Hopper", "body_mass", f)]
+    torso = {c.mass for c in res.computed if c.walker == "Horse" and c.mass_bodies == ("torso",)}
+    assert torso == set(factors_for("Horse", "mass", SMALL["grid"])) - {1.0}
+    rows = [json.loads(x) for x in (tmp_path / CELLS_FILE).read_text().splitlines()]
+    assert {r["mass"] for r in rows if r["walker"] == "Horse" and r["mass_bodies"] == ["torso"]} == torso
+    assert any(by[("Horse", "mass", f)] != by[("Horse", "body_mass", f)] for f in torso)
+
+
+def test_cells_written_before_mass_bodies_existed_are_whole_body_cells(ckpt, tmp_path):
+    """A cells.jsonl row without ``mass_bodies`` (from an older sweep) scaled the whole body: a rerun keeps
+    it as the whole-body cell and computes only the cells that are new."""
+    first = run_sweep([ckpt], tmp_path, walkers=["Hopper"], workers=1, **SMALL)
+    path = tmp_path / CELLS_FILE
+    rows = [json.loads(x) for x in path.read_text().splitlines()]
+    path.write_text("".join(json.dumps({k: v for k, v in r.items() if k != "mass_bodies"}) + "\n" for r in rows))
+    again = run_sweep([ckpt], tmp_path, walkers=["Hopper"], workers=1, **SMALL)
+    assert again.computed == [] and again.skipped == len(first.computed)
+    assert again.rows == first.rows

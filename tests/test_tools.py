@@ -197,20 +197,27 @@ def test_bench_scaling_splits_the_configs_own_envs_when_every_rank_count_divides
 
 
 def test_table3_combines_sweeps_and_its_gap_is_the_difference_of_the_two_models_averages(tmp_path, capsys):
-    """Two sweeps in two folders (a NerveNet checkpoint that keeps 90% under every perturbation, an MLP
-    Sharing one that keeps 40%): the section lists both, and the last line is 90 − 40 = 50 points."""
-    from mtnerve.robustness import STUDY_LEVELS
+    """Two sweeps in two folders (a NerveNet checkpoint that keeps 90% under the study's perturbations and
+    60% when the whole of Horse, Wolf or Ostrich is heavier, an MLP Sharing one that keeps 40% under all):
+    the section lists both, and the last line is 90 − 40 = 50 points for mass and strength, and for the
+    whole-body mass (0.9 · 2 + 0.6 · 3) / 5 − 0.4 = 32 points (Hopper and HalfHumanoid's whole body is
+    the study's)."""
+    from mtnerve.robustness import STUDY_LEVELS, STUDY_MASS_BODIES
 
     table3 = tool("table3")
-    for name, model, keep in (("nn", "nervenet", 0.9), ("mlp", "mlp_sharing", 0.4)):
+    for name, model, keep, whole in (("nn", "nervenet", 0.9, 0.6), ("mlp", "mlp_sharing", 0.4, 0.4)):
         cells = []
         for walker, levels in STUDY_LEVELS.items():
-            pairs = [(1.0, 1.0)] + [(f, 1.0) for f in levels["mass"]] + [(1.0, f) for f in levels["strength"]]
-            for m, s in pairs:
-                r = 1000.0 if (m, s) == (1.0, 1.0) else 1000.0 * keep
+            parts = STUDY_MASS_BODIES.get(walker)
+            places = [(1.0, 1.0, None, 1.0)] + [(f, 1.0, parts, keep) for f in levels["mass"]]
+            places += [(1.0, f, None, keep) for f in levels["strength"]]
+            places += [(f, 1.0, None, whole) for f in levels["mass"] if parts]
+            for m, s, bodies, kept in places:
+                r = 1000.0 * kept
                 cells.append({"checkpoint": f"/r/{name}/checkpoints/ckpt_0000001.pt", "model": model, "walker": walker, "mass": m,
-                              "strength": s, "episodes": 2, "seed": 0, "max_steps": None, "mean": r, "std": 0.0,
-                              "returns": [r, r], "lengths": [1000, 1000], "distances": [1.0, 1.0]})  # fmt: skip
+                              "mass_bodies": bodies and list(bodies), "strength": s, "episodes": 2, "seed": 0,
+                              "max_steps": None, "mean": r, "std": 0.0, "returns": [r, r], "lengths": [1000, 1000],
+                              "distances": [1.0, 1.0]})  # fmt: skip
         (tmp_path / "sweeps" / name).mkdir(parents=True)
         (tmp_path / "sweeps" / name / "cells.jsonl").write_text("".join(json.dumps(c) + "\n" for c in cells))
     doc = tmp_path / "RESULTS.md"
@@ -218,9 +225,10 @@ def test_table3_combines_sweeps_and_its_gap_is_the_difference_of_the_two_models_
     assert table3.main([str(tmp_path / "sweeps"), "--doc", str(doc)]) == 0
     text = doc.read_text()
     assert text.startswith("before\n") and text.endswith("after\n") and "old" not in text
-    assert "| nervenet (nn) | 90.0% | 90.0% | 90.0% | 90.0% | 90.0% | 90.0% ± 0.0 |" in text
-    assert "| mlp_sharing (mlp) | 40.0% |" in text
-    assert capsys.readouterr().out.splitlines()[-1] == "nervenet_minus_mlp_sharing=50.0 50.0"
+    assert text.count("| nervenet (nn) | 90.0% | 90.0% | 90.0% | 90.0% | 90.0% | 90.0% ± 0.0 |") == 2
+    assert "| nervenet (nn) | 90.0% | 90.0% | 60.0% | 60.0% | 60.0% | 72.0% ± 0.0 |" in text  # HalfH, Hopper first
+    assert text.count("| mlp_sharing (mlp) | 40.0% |") == 3
+    assert capsys.readouterr().out.splitlines()[-1] == "nervenet_minus_mlp_sharing=50.0 50.0 32.0"
 
 
 def test_dp_learning_check_paired_difference_matches_the_statistics_module():

@@ -8,9 +8,9 @@ checkpoint) is read and combined: per checkpoint, perturbed ÷ unperturbed mean 
 study's five levels per walker, the five walkers' average with its bootstrap standard error over the
 episodes per cell, beside the paper's (``mtnerve.robustness.summary_markdown``). Writes the Markdown
 between ``<!-- table3:begin -->`` and ``<!-- table3:end -->`` in ``--doc`` (or prints it) and the ratio
-against factor plot to ``--plot``. The last line printed is ``nervenet_minus_mlp_sharing=<mass> <strength>``:
+against factor plot to ``--plot``. The last line printed is ``nervenet_minus_mlp_sharing=<mass> <strength> <body_mass>``:
 NerveNet's average ratio minus MLP Sharing's, in percentage points, over their checkpoints (nan until
-both are swept).
+both are swept), for the study's mass change, the strength change and the whole-body mass change.
 """
 
 from __future__ import annotations
@@ -92,7 +92,7 @@ def main(argv: list[str] | None = None) -> int:
         plot_sweep(rows, args.plot)
         print(f"wrote {args.plot}")
     gap = model_gap(rows)
-    print(f"nervenet_minus_mlp_sharing={gap['mass']:.1f} {gap['strength']:.1f}")
+    print("nervenet_minus_mlp_sharing=" + " ".join(f"{gap[k]:.1f}" for k in KINDS))
     return 0
 
 

@@ -45,7 +45,10 @@ class WalkerEnv(gym.Env):
         reset_noise, reset_noise_kind: see :class:`mtnerve.walkers.WalkerSpec`.
         termination: a :class:`TerminationRule` (or its fields as a dict); for a user's body the default
             ends an episode only on a non-finite state.
-        mass_scale: multiplies every body's mass and inertia.
+        mass_scale: multiplies the mass and inertia of every body, or of the ``mass_bodies`` alone.
+        mass_bodies: names of the bodies ``mass_scale`` applies to (None: every body). With a body's
+            geometry fixed, scaling its mass and inertia is scaling its density, as NerveNet's
+            robustness study did to the torso alone of Horse, Wolf and Ostrich.
         strength_scale: multiplies every actuator's gear.
         body_nodes: build the Morphology with body nodes.
         render_mode: ``"rgb_array"`` or None.
@@ -67,6 +70,7 @@ class WalkerEnv(gym.Env):
         reset_noise_kind: str | None = None,
         termination: TerminationRule | dict | None = None,
         mass_scale: float = 1.0,
+        mass_bodies: list[str] | tuple[str, ...] | None = None,
         strength_scale: float = 1.0,
         body_nodes: bool = False,
         render_mode: str | None = None,
@@ -113,6 +117,11 @@ class WalkerEnv(gym.Env):
             raise ValueError(f"reset_noise_kind must be 'uniform' or 'cheetah', got {self.reset_noise_kind!r}")
         self.frame_skip = 4 if frame_skip is None else int(frame_skip)
         self.mass_scale, self.strength_scale = float(mass_scale), float(strength_scale)
+        if isinstance(mass_bodies, str) or (
+            mass_bodies is not None and not all(isinstance(b, str) for b in mass_bodies)
+        ):
+            raise ValueError(f"mass_bodies must be a list of body names (or None: every body), got {mass_bodies!r}")
+        self.mass_bodies = None if mass_bodies is None else tuple(mass_bodies)
 
         # Compiled once: the Morphology is read from the same model (before any scaling edits it).
         self.model = compile_mjcf(xml_file)
@@ -130,7 +139,7 @@ class WalkerEnv(gym.Env):
                 "when the model has an acceleration-stage sensor; add one (e.g. <sensor><accelerometer "
                 "site=.../></sensor>) or leave contact_cost at 0"
             )
-        self._scale_model(self.mass_scale, self.strength_scale)
+        self._scale_model(self.mass_scale, self.strength_scale, self.mass_bodies)
 
         self.dt = self.model.opt.timestep * self.frame_skip
         self._root_body = self.morphology.nodes[0].body_id
@@ -150,9 +159,19 @@ class WalkerEnv(gym.Env):
         self._renderer: mujoco.Renderer | None = None
 
     # ------------------------------------------------------------------ model edits
-    def _scale_model(self, mass_scale: float, strength_scale: float) -> None:
-        self.model.body_mass[1:] *= mass_scale
-        self.model.body_inertia[1:] *= mass_scale
+    def _scale_model(self, mass_scale: float, strength_scale: float, mass_bodies: tuple[str, ...] | None) -> None:
+        if mass_bodies is None:
+            ids = np.arange(1, self.model.nbody)  # every body but the world
+        else:
+            names = [self.model.body(i).name for i in range(1, self.model.nbody)]
+            unknown = [b for b in mass_bodies if b not in names]
+            if not mass_bodies:
+                raise ValueError("mass_bodies is empty: name at least one body, or None for every body")
+            if unknown:
+                raise ValueError(f"mass_bodies: {self.morphology.name} has no body {unknown}; its bodies are {names}")
+            ids = np.array([self.model.body(b).id for b in mass_bodies])
+        self.model.body_mass[ids] *= mass_scale
+        self.model.body_inertia[ids] *= mass_scale
         self.model.actuator_gear[:, 0] *= strength_scale
         mujoco.mj_setConst(self.model, self.data)
 
@@ -276,6 +295,7 @@ class WalkerEnv(gym.Env):
             "forward_body": self.forward_body,
             "frame_skip": self.frame_skip,
             "mass_scale": self.mass_scale,
+            "mass_bodies": None if self.mass_bodies is None else list(self.mass_bodies),
             "strength_scale": self.strength_scale,
             "termination": asdict(self.termination),
         }
