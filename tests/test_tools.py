@@ -229,6 +229,16 @@ def test_table3_combines_sweeps_and_its_gap_is_the_difference_of_the_two_models_
     assert "| nervenet (nn) | 90.0% | 90.0% | 60.0% | 60.0% | 60.0% | 72.0% ± 0.0 |" in text  # HalfH, Hopper first
     assert text.count("| mlp_sharing (mlp) | 40.0% |") == 3
     assert capsys.readouterr().out.splitlines()[-1] == "nervenet_minus_mlp_sharing=50.0 50.0 32.0"
+    # Horse, Wolf and Ostrich alone, into a section of another name: the averages are over those three.
+    doc.write_text("<!-- hwo:begin -->\n<!-- hwo:end -->\n" + doc.read_text())
+    args = [str(tmp_path / "sweeps"), "--walkers", "Horse", "Wolf", "Ostrich", "--doc", str(doc), "--section", "hwo"]
+    assert table3.main(args) == 0
+    hwo = doc.read_text().split("<!-- hwo:end -->")[0]
+    assert (
+        "| nervenet (nn) | 60.0% | 60.0% | 60.0% | 60.0% ± 0.0 |" in hwo and "| model | Horse | Ostrich | Wolf |" in hwo
+    )
+    assert capsys.readouterr().out.splitlines()[-1] == "nervenet_minus_mlp_sharing=50.0 50.0 20.0"
+    assert "| nervenet (nn) | 90.0% | 90.0% | 60.0% |" in doc.read_text()  # the table3 section is untouched
 
 
 def test_dp_learning_check_paired_difference_matches_the_statistics_module():

@@ -2,13 +2,17 @@
 """Table 3 of the NerveNet paper in our numbers, from the robustness sweeps under one folder.
 
     python tools/table3.py results/table3 --doc docs/RESULTS.md --plot docs/table3_robustness.png
+    python tools/table3.py results/table3 results/table3_extra --walkers Horse Wolf Ostrich \
+        --doc docs/RESULTS.md --section table3-hwo
+
 
 Every ``cells.jsonl`` below the folder (one ``tools/robustness_sweep.py --out`` each, e.g. one per
 checkpoint) is read and combined: per checkpoint, perturbed ÷ unperturbed mean return averaged over the
 study's five levels per walker, the five walkers' average with its bootstrap standard error over the
 episodes per cell, beside the paper's (``mtnerve.robustness.summary_markdown``). Writes the Markdown
-between ``<!-- table3:begin -->`` and ``<!-- table3:end -->`` in ``--doc`` (or prints it) and the ratio
-against factor plot to ``--plot``. The last line printed is ``nervenet_minus_mlp_sharing=<mass> <strength> <body_mass>``:
+between ``<!-- table3:begin -->`` and ``<!-- table3:end -->`` in ``--doc`` (``--section NAME``: between
+``<!-- NAME:begin -->`` and ``<!-- NAME:end -->``), or prints it, and the ratio against factor plot to
+``--plot``. ``--walkers`` keeps those walkers' cells alone (the averages are then over them). The last line printed is ``nervenet_minus_mlp_sharing=<mass> <strength> <body_mass>``:
 NerveNet's average ratio minus MLP Sharing's, in percentage points, over their checkpoints (nan until
 both are swept), for the study's mass change, the strength change and the whole-body mass change.
 """
@@ -35,16 +39,15 @@ from mtnerve.robustness import (  # noqa: E402
     summary_markdown,
 )
 
-BEGIN, END = "<!-- table3:begin -->", "<!-- table3:end -->"
 
-
-def read_sweeps(folder: Path) -> list[dict]:
-    """Every finished cell of every sweep under ``folder`` (a cell's key includes its checkpoint)."""
+def read_sweeps(*folders: Path) -> list[dict]:
+    """Every finished cell of every sweep under the ``folders`` (a cell's key includes its checkpoint)."""
     rows: list[dict] = []
-    for path in sorted(folder.rglob("cells.jsonl")):
-        rows += list(read_cells(path).values())
+    for folder in folders:
+        for path in sorted(folder.rglob("cells.jsonl")):
+            rows += list(read_cells(path).values())
     if not rows:
-        raise SystemExit(f"error: no cells.jsonl under {folder}")
+        raise SystemExit(f"error: no cells.jsonl under {', '.join(map(str, folders))}")
     return rows
 
 
@@ -67,11 +70,21 @@ def model_gap(rows: list[dict]) -> dict[str, float]:
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("folder", type=Path, help="folder holding the sweeps' output folders, e.g. results/table3")
+    p.add_argument(
+        "folders", nargs="+", type=Path, help="folders holding the sweeps' output folders, e.g. results/table3"
+    )
+    p.add_argument("--walkers", nargs="+", help="only these walkers' cells (default: every walker swept)")
     p.add_argument("--doc", type=Path, help="Markdown file whose table3 section is rewritten (else printed)")
+    p.add_argument(
+        "--section", default="table3", help="the doc's section markers: <!-- NAME:begin/end --> (default table3)"
+    )
     p.add_argument("--plot", type=Path, help="PNG of ratio against factor, a panel per walker and kind")
     args = p.parse_args(argv)
-    cells = read_sweeps(args.folder)
+    cells = read_sweeps(*args.folders)
+    if args.walkers:
+        cells = [c for c in cells if c["walker"] in args.walkers]
+        if not cells:
+            raise SystemExit(f"error: no cell of the walkers {args.walkers} in the sweeps")
     episodes = sorted({c["episodes"] for c in cells})
     seeds = sorted({c["seed"] for c in cells})
     rows = results_table(cells)
@@ -84,8 +97,8 @@ def main(argv: list[str] | None = None) -> int:
         )
     text = "\n".join(lines).strip() + "\n"
     if args.doc:
-        write_between_markers(args.doc, text, BEGIN, END)
-        print(f"wrote the Table 3 section of {args.doc}")
+        write_between_markers(args.doc, text, f"<!-- {args.section}:begin -->", f"<!-- {args.section}:end -->")
+        print(f"wrote the {args.section} section of {args.doc}")
     else:
         print(text)
     if args.plot:
