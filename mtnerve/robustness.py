@@ -473,7 +473,7 @@ def plot_sweep(rows: Sequence[dict], path: Path) -> None:
 
     walkers = sorted({r["walker"] for r in rows})
     labels = sorted({r["label"] for r in rows})
-    kinds = [k for k in KINDS if any(r["kind"] == k and r["factor"] != 1.0 for r in rows)]
+    kinds = [k for k in KINDS if any(r["kind"] == k and r["factor"] != 1.0 for r in rows)] or list(KINDS)
     fig, axes = plt.subplots(
         len(kinds), len(walkers), figsize=(3.2 * len(walkers), 2.8 * len(kinds)), squeeze=False, sharey=True
     )
