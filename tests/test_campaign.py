@@ -160,6 +160,12 @@ def test_table2_ratio_is_multi_over_single_as_multitask_ratio_computes_it(tmp_pa
         expect.append(100 * multi[w] / single[w])
         assert f"{multi[w]:.0f} (4.0 m), {100 * multi[w] / single[w]:.0f}%" in text
     assert mean == pytest.approx(sum(expect) / len(expect))
+    # A second seed still training is listed per seed but stays out of the mean until it finishes.
+    young = table2.Run("mt-s1", "nervenet", walkers, 1, [{**row, **{f"return/{w}": 0.0 for w in walkers}}
+                                                          for row in runs[0].rows], 0.2)  # fmt: skip
+    text2, mean2 = table2.tables(runs + [young], last=40)
+    assert mean2 == mean and "NerveNet multi-task, seed 0 (seed 1 training: per seed below)" in text2
+    assert "| mt-s1 | 0 (4.0 m)" in text2
 
 
 def test_several_campaign_files_are_one_queue_in_their_order(tmp_path):

@@ -7,7 +7,8 @@ Each run directory of the campaign is classed by its resolved ``config.yaml``: a
 five walkers) by its model kind, a single-task run by its model kind and walker. A run's reward on a
 walker is the mean over its last ``--last`` logged iterations (40, as the paper) of ``return/<walker>``
 (each the mean of the latest finished episodes); metres per episode likewise from ``distance/<walker>``.
-Multi-task runs of one model over several seeds are averaged (each seed is listed too). The ratio is
+Multi-task runs of one model over several seeds are averaged (each seed is listed too): the finished
+seeds alone once one has finished, so a seed still training does not pull the mean down. The ratio is
 multi-task ÷ single-task of the same model (MLP Sharing's denominator is the single-task MLP), given
 once the single-task run has finished; a run that has not reached its total is marked with the share
 of it done.
@@ -105,10 +106,12 @@ def tables(runs: list[Run], last: int) -> tuple[str, float]:
     lines.append("|---" * (len(WALKERS) + 2) + "|")
     nervenet_mean = math.nan
     for kind in ["nervenet", "mlp_sharing", "mlp_aggregation", "treenet"]:
-        group = multi.get(kind)
-        if not group:
+        everyone = multi.get(kind)
+        if not everyone:
             continue
+        group = [r for r in everyone if r.done >= 1] or everyone  # the finished seeds, once there are any
         seeds = ", ".join(str(r.seed) for r in sorted(group, key=lambda r: r.seed))
+        later = sorted(r.seed for r in everyone if r not in group)
         cells, ratios = [], []
         for i, w in enumerate(WALKERS):
             ret = _mean([r.final("return", w, last) for r in group])
@@ -127,6 +130,8 @@ def tables(runs: list[Run], last: int) -> tuple[str, float]:
             nervenet_mean = mean_ratio
         paper = f" [{PAPER_MEAN[kind]:.1f}%]" if kind in PAPER_MEAN else ""
         label = f"{LABELS[kind]} multi-task, seed{'s' if len(group) > 1 else ''} {seeds}{_progress(group)}"
+        if later:
+            label += f" (seed{'s' if len(later) > 1 else ''} {', '.join(map(str, later))} training: per seed below)"
         lines.append(
             f"| {label} | " + " | ".join(cells) + f" | {_fmt(mean_ratio, 1)}{'%' if mean_ratio else ''}{paper} |"
         )
