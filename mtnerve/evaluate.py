@@ -123,8 +123,9 @@ def make_eval_env(
     The run's ``env.env_kwargs`` (e.g. a control cost) and the ``env.body_kwargs`` of the body of this
     name (a walker's, or the MJCF file's stem) apply as in training, except the scales, which are this
     call's (``mass_bodies``: the bodies ``mass_scale`` applies to, None for all); ``env_options``
-    (``mtnerve eval --env-option``) go over both. Raises :class:`EvalError` for an unknown id or an env that is not an mtnerve walker
-    env, :class:`~mtnerve.morphology.MorphologyError` for an MJCF body mtnerve cannot read, and
+    (``mtnerve eval --env-option``) go over both. Raises :class:`EvalError` for an unknown id, an env
+    that is not an mtnerve walker env or an option the body refuses,
+    :class:`~mtnerve.morphology.MorphologyError` for an MJCF body mtnerve cannot read, and
     :class:`UnsupportedBodyError` for a body the model cannot drive.
     """
     from mtnerve.envs import GENERIC_ENV_ID
