@@ -71,6 +71,13 @@ def mass_bodies_for(walker: str, kind: str) -> tuple[str, ...] | None:
     return STUDY_MASS_BODIES.get(walker) if kind == "mass" else None
 
 
+def perturbation(walker: str, kind: str, factor: float) -> tuple[float, float, tuple[str, ...] | None]:
+    """``(mass factor, strength factor, mass bodies as a key)`` of a ``kind`` cell of ``walker`` at ``factor``."""
+    if kind == "strength":
+        return (1.0, factor, None)
+    return (factor, 1.0, _bodies_key(mass_bodies_for(walker, kind), factor))
+
+
 def factors_for(walker: str, kind: str, grid: Sequence[float] = DEFAULT_GRID, study: bool = True) -> list[float]:
     """The sorted factors swept for ``walker`` and ``kind`` (one of :data:`KINDS`), always including 1.0."""
     fs = set(round(float(f), 6) for f in grid) | {1.0}
@@ -257,11 +264,7 @@ def run_sweep(
     cells: list[Cell] = []
     for ckpt, _, ws in resolved:
         for w in ws:
-            places = {(1.0, 1.0, None)}
-            for kind in ("mass", "body_mass"):
-                bodies = mass_bodies_for(w, kind)
-                places |= {(f, 1.0, _bodies_key(bodies, f)) for f in factors_for(w, kind, grid, study)}
-            places |= {(1.0, f, None) for f in factors_for(w, "strength", grid, study)}
+            places = {perturbation(w, kind, f) for kind in KINDS for f in factors_for(w, kind, grid, study)}
             cells += [
                 Cell(ckpt, w, m, s, episodes, seed, max_steps, b)
                 for m, s, b in sorted(places, key=lambda p: (p[0], p[1], p[2] or ()))
@@ -384,9 +387,7 @@ def study_ratio_se(cell_rows: Sequence[dict], resamples: int = 500, seed: int = 
             for walker in sorted({r["walker"] for r in cell_rows if r["checkpoint"] == ckpt}):
                 base = by.get((ckpt, walker, 1.0, 1.0, None))
                 levels = study_levels(walker, kind)
-                bodies = mass_bodies_for(walker, kind)
-                cells = [by.get((ckpt, walker, 1.0, f, None) if kind == "strength" else
-                                (ckpt, walker, f, 1.0, _bodies_key(bodies, f))) for f in levels]  # fmt: skip
+                cells = [by.get((ckpt, walker, *perturbation(walker, kind, f))) for f in levels]
                 if base is None or base["mean"] <= 0 or not levels or any(c is None for c in cells):
                     continue
                 b = np.maximum(_bootstrap_means(base, rng, resamples), 1e-9)
