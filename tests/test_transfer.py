@@ -168,3 +168,29 @@ def test_the_pca_picture_is_drawn_for_two_bodies(tmp_path):
         "body",
         "body",
     ]
+
+
+def test_zero_shot_of_random_alone_needs_no_trained_run_and_resumes(tmp_path):
+    """``zero-shot --method random`` fills the Random cells of a family with no source run trained yet,
+    leaves every other cell "not yet run", and a rerun adds no cell."""
+    import importlib.util
+    from pathlib import Path
+
+    spec = importlib.util.spec_from_file_location(
+        "tools_transfer", Path(__file__).parent.parent / "tools" / "transfer.py"
+    )
+    tool = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(tool)
+    argv = ["zero-shot", "--results", str(tmp_path), "--family", "Centipede", "--method", "random", "--episodes", "2"]
+    assert tool.main(argv) == 0
+    cells = tool.read_cells(tmp_path / "zero_shot" / "cells.jsonl")
+    source, _, targets, _, _ = tool.FAMILIES["Centipede"]
+    assert sorted(c["target"] for c in cells) == sorted([source, *targets])
+    assert {c["method"] for c in cells} == {"random"} and all(c["episodes"] == 2 for c in cells)
+    table = (tmp_path / "zero_shot" / "table.md").read_text()
+    for target in targets:
+        row = next(line for line in table.splitlines() if line.startswith(f"| {source} → {target} |"))
+        random_cell, *others = row.strip("|").split("|")[1:]
+        assert "not yet run" not in random_cell and all("not yet run" in c for c in others)
+    assert tool.main(argv) == 0
+    assert len(tool.read_cells(tmp_path / "zero_shot" / "cells.jsonl")) == len(cells)

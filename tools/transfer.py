@@ -8,7 +8,7 @@ or step by step:
     python tools/campaign.py run configs/campaigns/transfer.yaml --jobs 2           # sources + from-scratch runs
     python tools/transfer.py prepare                                                # MLPP/MLPAA starting points
     python tools/campaign.py run configs/campaigns/transfer_finetune.yaml --jobs 2  # fine-tuning runs
-    python tools/transfer.py zero-shot [--episodes 100]                             # the zero-shot table
+    python tools/transfer.py zero-shot [--episodes 100] [--method random]           # the zero-shot table
     python tools/transfer.py curves                                                 # fine-tuning curves + summary
 
 and the pieces on their own:
@@ -110,8 +110,9 @@ def run_cell(results: Path, source: str, prefix: str, target: str, method: str, 
             "std_distance": r.std_distance, "mean_length": r.mean_length, "checkpoint": ckpt, "step": step}  # fmt: skip
 
 
-def zero_shot(results: Path, episodes: int, families: list[str]) -> Path:
-    """Every cell of the study not yet in ``cells.jsonl``, then the table; returns the table's path."""
+def zero_shot(results: Path, episodes: int, families: list[str], methods: list[str] | None = None) -> Path:
+    """Every cell of the study not yet in ``cells.jsonl`` (of ``methods`` alone, if given: Random needs
+    no trained run), then the table; returns the table's path."""
     import torch
 
     torch.set_num_threads(1)  # one observation per forward: more threads only contend
@@ -125,7 +126,7 @@ def zero_shot(results: Path, episodes: int, families: list[str]) -> Path:
             (t, m) for t in targets for m in METHODS
         ]
         for target, method in todo:
-            if (source, target, method, episodes) in done:
+            if (source, target, method, episodes) in done or (methods and method not in methods):
                 continue
             cell = run_cell(results, source, prefix, target, method, episodes)
             with open(cells_path, "a") as f:
@@ -369,6 +370,8 @@ def main(argv: list[str] | None = None) -> int:
             p.add_argument("--episodes", type=int, default=100, help="episodes per cell (default 100, as the paper)")
         if name == "zero-shot":
             p.add_argument("--family", choices=list(FAMILIES), action="append", help="only this family (repeatable)")
+            p.add_argument("--method", choices=[*METHODS, "mlp"], action="append",
+                           help="only this method's cells (repeatable; mlp: the source MLP on its own body)")  # fmt: skip
         if name == "reproduce":
             p.add_argument("--jobs", type=int, default=2, help="training runs at once (default 2)")
         if name == "prepare":
@@ -406,7 +409,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.command == "zero-shot":
         if args.episodes < 1 or not math.isfinite(args.episodes):
             parser.error("--episodes must be at least 1")
-        zero_shot(args.results, args.episodes, args.family or list(FAMILIES))
+        zero_shot(args.results, args.episodes, args.family or list(FAMILIES), args.method)
         return 0
     if args.command == "curves":
         curves(args.results)
