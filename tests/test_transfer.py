@@ -170,9 +170,9 @@ def test_the_pca_picture_is_drawn_for_two_bodies(tmp_path):
     ]
 
 
-def test_zero_shot_of_random_alone_needs_no_trained_run_and_resumes(tmp_path):
-    """``zero-shot --method random`` fills the Random cells of a family with no source run trained yet,
-    leaves every other cell "not yet run", and a rerun adds no cell."""
+def test_zero_shot_takes_no_cell_from_an_unfinished_run_and_resumes(tmp_path, capsys):
+    """With no source run finished, ``zero-shot`` fills the Random cells alone (``--method mlp`` none),
+    says which runs it waits for, leaves every other cell "not yet run", and a rerun adds no cell."""
     import importlib.util
     from pathlib import Path
 
@@ -181,9 +181,13 @@ def test_zero_shot_of_random_alone_needs_no_trained_run_and_resumes(tmp_path):
     )
     tool = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(tool)
-    argv = ["zero-shot", "--results", str(tmp_path), "--family", "Centipede", "--method", "random", "--episodes", "2"]
+    (tmp_path / "c6-mlp" / "checkpoints").mkdir(parents=True)  # started, not finished
+    argv = ["zero-shot", "--results", str(tmp_path), "--family", "Centipede", "--episodes", "2"]
+    cells_path = tmp_path / "zero_shot" / "cells.jsonl"
+    assert tool.main([*argv, "--method", "mlp"]) == 0
+    assert tool.read_cells(cells_path) == [] and "c6-mlp has not finished" in capsys.readouterr().out
     assert tool.main(argv) == 0
-    cells = tool.read_cells(tmp_path / "zero_shot" / "cells.jsonl")
+    cells = tool.read_cells(cells_path)
     source, _, targets, _, _ = tool.FAMILIES["Centipede"]
     assert sorted(c["target"] for c in cells) == sorted([source, *targets])
     assert {c["method"] for c in cells} == {"random"} and all(c["episodes"] == 2 for c in cells)
@@ -193,4 +197,4 @@ def test_zero_shot_of_random_alone_needs_no_trained_run_and_resumes(tmp_path):
         random_cell, *others = row.strip("|").split("|")[1:]
         assert "not yet run" not in random_cell and all("not yet run" in c for c in others)
     assert tool.main(argv) == 0
-    assert len(tool.read_cells(tmp_path / "zero_shot" / "cells.jsonl")) == len(cells)
+    assert len(tool.read_cells(cells_path)) == len(cells)

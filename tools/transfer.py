@@ -83,6 +83,11 @@ def read_cells(path: Path) -> list[dict]:
     return out
 
 
+def source_run(results: Path, prefix: str, method: str) -> Path:
+    """The trained run a method's cells come from (MLPP and MLPAA convert the source MLP)."""
+    return results / f"{prefix}-{'mlp' if method in ('mlp', 'mlpp', 'mlpaa') else method}"
+
+
 def run_cell(results: Path, source: str, prefix: str, target: str, method: str, episodes: int) -> dict:
     """Evaluate one method on one target body: ``episodes`` deterministic episodes from seeds 0…"""
     from mtnerve.checkpoint import restore_policy
@@ -95,7 +100,7 @@ def run_cell(results: Path, source: str, prefix: str, target: str, method: str, 
     if method == "random":
         r, ckpt, step = evaluate_random(gym_id, episodes=episodes, seed=0), "", 0
     else:
-        run = results / f"{prefix}-{'mlp' if method in ('mlp', 'mlpp', 'mlpaa') else method}"
+        run = source_run(results, prefix, method)
         if method in ("mlpp", "mlpaa"):
             state = transfer_state(run, target, method)
             policy, norm, cfg = restore_policy(state)
@@ -112,7 +117,9 @@ def run_cell(results: Path, source: str, prefix: str, target: str, method: str, 
 
 def zero_shot(results: Path, episodes: int, families: list[str], methods: list[str] | None = None) -> Path:
     """Every cell of the study not yet in ``cells.jsonl`` (of ``methods`` alone, if given: Random needs
-    no trained run), then the table; returns the table's path."""
+    no trained run), then the table; returns the table's path. A method whose source run has not
+    finished is skipped, so that no cell is ever taken from a policy still training (a cell once
+    written is never recomputed)."""
     import torch
 
     torch.set_num_threads(1)  # one observation per forward: more threads only contend
@@ -125,14 +132,20 @@ def zero_shot(results: Path, episodes: int, families: list[str], methods: list[s
         todo = [(source, m) for m in ("random", "mlp", "treenet", "nervenet")] + [
             (t, m) for t in targets for m in METHODS
         ]
+        waiting = set()
         for target, method in todo:
             if (source, target, method, episodes) in done or (methods and method not in methods):
+                continue
+            if method != "random" and not finished(source_run(results, prefix, method)):
+                waiting.add(source_run(results, prefix, method))
                 continue
             cell = run_cell(results, source, prefix, target, method, episodes)
             with open(cells_path, "a") as f:
                 f.write(json.dumps(cell) + "\n")
             print(f"{source} -> {target} {LABELS[method]:9s} {cell['mean_return']:9.1f} ± {cell['std_return']:.1f}  "
                   f"{cell['mean_distance']:.2f} m", flush=True)  # fmt: skip
+        for run in sorted(waiting):
+            print(f"{run} has not finished (no finished.json): its cells are left for a later run", flush=True)
     return write_table(out, episodes)
 
 
