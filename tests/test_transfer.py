@@ -19,6 +19,19 @@ from mtnerve.train import train
 from mtnerve.transfer import action_keys, evaluate_random, obs_keys, transfer_checkpoint, transfer_mlp
 
 
+def transfer_tool():
+    """``tools/transfer.py`` as a module (tools/ is not a package)."""
+    import importlib.util
+    from pathlib import Path
+
+    spec = importlib.util.spec_from_file_location(
+        "tools_transfer", Path(__file__).parent.parent / "tools" / "transfer.py"
+    )
+    tool = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(tool)
+    return tool
+
+
 def body(name: str):
     return gym.make(mtnerve.env_id(name), disable_env_checker=True).unwrapped.morphology
 
@@ -151,14 +164,7 @@ def test_joint_states_are_what_the_shared_output_network_reads(tmp_path):
 
 
 def test_the_pca_picture_is_drawn_for_two_bodies(tmp_path):
-    import importlib.util
-    from pathlib import Path
-
-    spec = importlib.util.spec_from_file_location(
-        "tools_transfer", Path(__file__).parent.parent / "tools" / "transfer.py"
-    )
-    tool = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(tool)
+    tool = transfer_tool()
     run = _tiny_run(tmp_path, "nervenet", "Snake-3")
     out = tool.joint_pca(run, ["Snake-3", "Snake-5"], tmp_path / "pca.png", steps=20)
     assert out.stat().st_size > 10_000 and out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
@@ -173,14 +179,7 @@ def test_the_pca_picture_is_drawn_for_two_bodies(tmp_path):
 def test_zero_shot_takes_no_cell_from_an_unfinished_run_and_resumes(tmp_path, capsys):
     """With no source run finished, ``zero-shot`` fills the Random cells alone (``--method mlp`` none),
     says which runs it waits for, leaves every other cell "not yet run", and a rerun adds no cell."""
-    import importlib.util
-    from pathlib import Path
-
-    spec = importlib.util.spec_from_file_location(
-        "tools_transfer", Path(__file__).parent.parent / "tools" / "transfer.py"
-    )
-    tool = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(tool)
+    tool = transfer_tool()
     (tmp_path / "c6-mlp" / "checkpoints").mkdir(parents=True)  # started, not finished
     argv = ["zero-shot", "--results", str(tmp_path), "--family", "Centipede", "--episodes", "2"]
     cells_path = tmp_path / "zero_shot" / "cells.jsonl"

@@ -136,8 +136,9 @@ def zero_shot(results: Path, episodes: int, families: list[str], methods: list[s
         for target, method in todo:
             if (source, target, method, episodes) in done or (methods and method not in methods):
                 continue
-            if method != "random" and not finished(source_run(results, prefix, method)):
-                waiting.add(source_run(results, prefix, method))
+            run = source_run(results, prefix, method)
+            if method != "random" and not finished(run):
+                waiting.add(run)
                 continue
             cell = run_cell(results, source, prefix, target, method, episodes)
             with open(cells_path, "a") as f:
