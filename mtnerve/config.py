@@ -59,6 +59,11 @@ class PPOConfig:
     lr_min / lr_max: the bounds of the "kl_adaptive" schedule (no other schedule reads them).
     target_kl: the KL the "kl_adaptive" schedule and ``kl_early_stop`` aim at (nothing else reads it).
     kl_early_stop: stop an iteration's epochs once the approximate KL exceeds 1.5·target_kl.
+    value_warmup_iterations: the run's first this many iterations train only the value function
+        (the parameters of the model's ``value_modules``); the policy, and so the actions, stay as
+        they start. For fine-tuning (``--init-from``) on a body whose value network starts fresh:
+        without it the first updates follow advantages of an untrained value function. The steps
+        count towards ``total_steps``; 0 (the default) turns it off.
     adam_eps: Adam's epsilon.
     norm_adv: normalise the advantages over each minibatch to mean 0 and std 1.
     task_weighting: "task" (each body's mean loss weighted equally, as NerveNet averages per-task
@@ -85,6 +90,7 @@ class PPOConfig:
     lr_max: float = 1e-2
     target_kl: float = 0.01
     kl_early_stop: bool = False
+    value_warmup_iterations: int = 0
     adam_eps: float = 1e-5
     norm_adv: bool = True
     task_weighting: str = "task"
@@ -339,6 +345,8 @@ def _check_values(cfg: Config) -> None:
             need(width > 0, f"model.{key}[{i}]", f"a layer width must be positive, got {width}")
     for key in ("steps_per_env", "epochs", "minibatch_size"):
         need(getattr(p, key) > 0, f"ppo.{key}", f"must be positive, got {getattr(p, key)}")
+    need(p.value_warmup_iterations >= 0, "ppo.value_warmup_iterations",
+         f"must be 0 or more, got {p.value_warmup_iterations}")  # fmt: skip
     need(0.0 < p.gamma <= 1.0, "ppo.gamma", f"must be in (0, 1], got {p.gamma}")
     need(0.0 <= p.gae_lambda <= 1.0, "ppo.gae_lambda", f"must be in [0, 1], got {p.gae_lambda}")
     for key in (

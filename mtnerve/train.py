@@ -452,7 +452,7 @@ def update(run: Run) -> dict[str, float]:
         batches = [TaskBatch(**{f.name: getattr(b, f.name).to(run.device) for f in fields(b)}) for b in batches]
     try:
         with matmul_precision(run.cfg.train.precision):  # the update only: see mtnerve/precision.py
-            stats = run.updater.update(batches)
+            stats = run.updater.update(batches, value_only=run.iteration < run.cfg.ppo.value_warmup_iterations)
     except NonFiniteError as exc:
         last = latest_checkpoint(run.run_dir)
         raise TrainingError(

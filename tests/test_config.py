@@ -41,6 +41,7 @@ def test_dotted_overrides_set_nested_values():
         ({"ppo": {"epochs": 2.5}}, [], "ppo.epochs"),
         ({"ppo": {"norm_obs": 1}}, [], "ppo.norm_obs"),
         ({"train": {"total_steps": -5}}, [], "train.total_steps"),  # negative step count
+        ({"ppo": {"value_warmup_iterations": -1}}, [], "ppo.value_warmup_iterations"),  # negative iteration count
         ({"ppo": {"steps_per_env": 0}}, [], "ppo.steps_per_env"),
         ({"env": {"walkers": ["Hopper", "Centaur"]}}, [], "env.walkers[1]"),  # unknown walker
         ({"env": {"xml_files": ["/no/such/file.xml"]}}, [], "env.xml_files[0]"),

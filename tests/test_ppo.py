@@ -1,5 +1,6 @@
 """The PPO update, normalisation and reward scaling."""
 
+import json
 import shutil
 from pathlib import Path
 
@@ -332,3 +333,60 @@ def test_the_fused_adam_makes_the_same_steps_as_the_reference_loop(bodies):
     for (name, pa), pb in zip(a.named_parameters(), b.parameters()):
         torch.testing.assert_close(pa, pb, rtol=1e-5, atol=1e-6, msg=name)
     assert all(not torch.equal(p, p0) for p, p0 in zip(a.parameters(), start) if p.grad is not None)
+
+
+@pytest.mark.parametrize(
+    ("kind", "options"),
+    [("mlp", ()), ("mlp_sharing", ()), ("mlp_aggregation", ()), ("treenet", ()), ("nervenet", ()),
+     ("nervenet", ("model.value=shared",)), ("nervenet", ("model.value=gnn",))],
+)  # fmt: skip
+def test_a_value_only_update_trains_the_value_and_leaves_the_actions_exactly_as_they_were(kind, options, bodies):
+    """A value warm-up's update (two of them: PyTorch's first Adam step, then the fused one) changes the
+    values but not one bit of the action distribution; the same update without the flag moves the actions."""
+    torch.manual_seed(0)
+    cfg = tiny_config(*options, kind=kind)
+    policy = build_model(cfg.model, bodies)
+    batches = fixed_batches(policy, bodies)
+    obs = [b.obs for b in batches]
+    with torch.no_grad():
+        before = policy(obs, [0, 1])
+    updater = PPOUpdater(policy, cfg.ppo)
+    for _ in range(2):
+        stats = updater.update(batches, value_only=True)
+    with torch.no_grad():
+        after = policy(obs, [0, 1])
+    for b, a in zip(before.mean + before.log_std, after.mean + after.log_std):
+        assert torch.equal(b, a)
+    assert not torch.allclose(torch.cat(before.value), torch.cat(after.value))
+    assert stats["approx_kl"] == 0.0 and stats["clipfrac"] == 0.0  # the ratio stays exactly 1
+    updater.update(batches)
+    with torch.no_grad():
+        moved = policy(obs, [0, 1])
+    assert any(not torch.equal(a, m) for a, m in zip(after.mean, moved.mean))
+
+
+def test_a_value_warmup_run_keeps_its_initial_policy_for_those_iterations_then_trains_it(tmp_path):
+    """``ppo.value_warmup_iterations=2`` of a 4-iteration run: after 2 iterations (one of them resumed)
+    every policy parameter equals the run's initial one, the value MLPs do not; after 4 the policy has
+    moved, and only the warm-up iterations log a KL of exactly 0."""
+    from mtnerve.checkpoint import load_checkpoint
+    from mtnerve.distributed import SINGLE
+    from mtnerve.train import build_run, seed_everything, train
+
+    cfg = tiny_config("ppo.value_warmup_iterations=2")
+    seed_everything(cfg.train.seed)  # as train() does before it builds the run
+    initial = build_run(cfg, tmp_path / "unused", SINGLE, torch.device("cpu"), torch.device("cpu")).policy
+    start = {k: v.detach().clone() for k, v in initial.state_dict().items()}
+    value_keys = {k for k in start if initial.is_value_parameter(k)}
+    assert value_keys and all(k.startswith("value_mlps.") for k in value_keys)
+
+    train(cfg, tmp_path / "run", max_iterations=1)
+    train(cfg, tmp_path / "run", resume=True, max_iterations=1)
+    warm = load_checkpoint(tmp_path / "run")["policy"]
+    assert all(torch.equal(start[k], warm[k]) for k in start if k not in value_keys)
+    assert any(not torch.equal(start[k], warm[k]) for k in value_keys)
+    train(cfg, tmp_path / "run", resume=True)
+    last = load_checkpoint(tmp_path / "run")["policy"]
+    assert any(not torch.equal(warm[k], last[k]) for k in start if k not in value_keys)
+    rows = [json.loads(line) for line in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
+    assert [r["approx_kl"] == 0.0 for r in rows] == [True, True, False, False]

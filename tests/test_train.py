@@ -167,7 +167,7 @@ def test_non_finite_update_stops_the_run_and_keeps_the_last_good_checkpoint(tmp_
     real_update = PPOUpdater.update
     calls = {"n": 0}
 
-    def update(self, batches):
+    def update(self, batches, value_only=False):
         calls["n"] += 1
         if calls["n"] == 3:
             raise NonFiniteError("PPO loss is nan")

@@ -6,6 +6,19 @@
 # reads it (a resumed run continues from its own checkpoint). Paths are relative to the repository root.
 results_dir: results/transfer
 runs:
+  # Fine-tuning settings pilot on Snake-4 (docs/TRANSFER.md "Fine-tuning settings"): the s4-ft runs below restart
+  # the lr at 3e-4 on a policy that its source sharpened at an lr annealed to 0, and their per-body value
+  # network starts fresh. Each setting below is applied to all three fine-tuned methods alike:
+  #   -kla:   10 value warm-up iterations, then NerveNet's adaptive lr (target KL 0.01) from 3e-4
+  #   -lowlr: 10 value warm-up iterations, then the linear schedule from 3e-5 (a tenth)
+  # The Centipede-8 runs after them take the setting the pilot's rule (written in docs/TRANSFER.md
+  # before its result) picks; the Snake-4 runs without a suffix stay as measured.
+  - {name: s4-ft-nervenet-kla, config: configs/snake3_nervenet.yaml, seed: 0, overrides: ['env.walkers=[Snake-4]', 'train.total_steps=500000', 'ppo.value_warmup_iterations=10', 'ppo.lr_schedule=kl_adaptive', 'ppo.target_kl=0.01'], init_from: results/transfer/s3-nervenet}
+  - {name: s4-ft-mlpaa-kla, config: configs/snake3_mlp.yaml, seed: 0, overrides: ['env.walkers=[Snake-4]', 'train.total_steps=500000', 'ppo.value_warmup_iterations=10', 'ppo.lr_schedule=kl_adaptive', 'ppo.target_kl=0.01'], init_from: results/transfer/init/s4-mlpaa}
+  - {name: s4-ft-mlpp-kla, config: configs/snake3_mlp.yaml, seed: 0, overrides: ['env.walkers=[Snake-4]', 'train.total_steps=500000', 'ppo.value_warmup_iterations=10', 'ppo.lr_schedule=kl_adaptive', 'ppo.target_kl=0.01'], init_from: results/transfer/init/s4-mlpp}
+  - {name: s4-ft-nervenet-lowlr, config: configs/snake3_nervenet.yaml, seed: 0, overrides: ['env.walkers=[Snake-4]', 'train.total_steps=500000', 'ppo.value_warmup_iterations=10', 'ppo.lr=3.0e-5'], init_from: results/transfer/s3-nervenet}
+  - {name: s4-ft-mlpaa-lowlr, config: configs/snake3_mlp.yaml, seed: 0, overrides: ['env.walkers=[Snake-4]', 'train.total_steps=500000', 'ppo.value_warmup_iterations=10', 'ppo.lr=3.0e-5'], init_from: results/transfer/init/s4-mlpaa}
+  - {name: s4-ft-mlpp-lowlr, config: configs/snake3_mlp.yaml, seed: 0, overrides: ['env.walkers=[Snake-4]', 'train.total_steps=500000', 'ppo.value_warmup_iterations=10', 'ppo.lr=3.0e-5'], init_from: results/transfer/init/s4-mlpp}
   - {name: c8-ft-nervenet, config: configs/centipede6_nervenet.yaml, seed: 0, overrides: ['env.walkers=[Centipede-8]', 'train.total_steps=1000000', 'model.role_embedding=true'], init_from: results/transfer/c6-nervenet-roles}
   - {name: c8-ft-mlpaa, config: configs/centipede6_mlp.yaml, seed: 0, overrides: ['env.walkers=[Centipede-8]', 'train.total_steps=1000000'], init_from: results/transfer/init/c8-mlpaa}
   - {name: c8-ft-mlpp, config: configs/centipede6_mlp.yaml, seed: 0, overrides: ['env.walkers=[Centipede-8]', 'train.total_steps=1000000'], init_from: results/transfer/init/c8-mlpp}

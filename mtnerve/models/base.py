@@ -50,6 +50,9 @@ class Policy(nn.Module, ABC):
     #: Dotted names of the ModuleLists/ParameterLists indexed by task (entry ``i`` belongs to
     #: ``morphologies[i]``): what ``--init-from`` maps between runs by body rather than by index.
     per_task: ClassVar[tuple[str, ...]] = ()
+    #: Dotted names of the modules only the value function reads (the action distribution does not
+    #: depend on them): what a value warm-up (``ppo.value_warmup_iterations``) trains.
+    value_modules: ClassVar[tuple[str, ...]] = ()
 
     def __init__(self, morphologies: Sequence[Morphology]) -> None:
         super().__init__()
@@ -58,6 +61,10 @@ class Policy(nn.Module, ABC):
     @abstractmethod
     def forward(self, obs: Sequence[Tensor], bodies: Sequence[Body], with_value: bool = True) -> PolicyOutput:
         """obs[i]: ``(k_i, obs_dim_i)`` normalised flat observations of body ``bodies[i]``."""
+
+    def is_value_parameter(self, name: str) -> bool:
+        """Whether parameter ``name`` (as ``named_parameters`` gives it) belongs to :attr:`value_modules`."""
+        return any(name == m or name.startswith(m + ".") for m in self.value_modules)
 
     def resolve(self, body: Body) -> tuple[int | None, Morphology]:
         """``(task index or None, morphology)`` for a task index or a Morphology."""

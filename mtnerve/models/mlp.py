@@ -28,6 +28,7 @@ class _MLPPolicy(Policy):
     supports_unseen_bodies = False
     kind = "mlp"
     per_task = ("pi", "vf", "log_std")
+    value_modules = ("vf",)
 
     def __init__(self, cfg: ModelConfig, morphologies: Sequence[Morphology]) -> None:
         super().__init__(morphologies)

@@ -365,6 +365,7 @@ class NerveNet(Policy):
 
     supports_unseen_bodies = True
     per_task = ("value_mlps",)
+    value_modules = ("value_mlps", "value_net", "value_readout")
     graph = "tree"
 
     def __init__(self, cfg: ModelConfig, morphologies: Sequence[Morphology]) -> None:

@@ -184,6 +184,10 @@ class PPOUpdater:
         # The parameters, listed once: walking the module tree for them took about 0.3 ms per minibatch.
         self.named_params = list(policy.named_parameters())
         self.params = [p for _, p in self.named_params]
+        # What a value-only update (a value warm-up) holds still: everything the actions depend on.
+        is_value = getattr(policy, "is_value_parameter", lambda name: False)  # a bare module: no value part
+        self.policy_params = [p for n, p in self.named_params if not is_value(n)]
+        self.has_value_params = len(self.policy_params) < len(self.params)
         self.optimizer = make_adam(self.params, cfg.lr, cfg.adam_eps)
         self.lr = cfg.lr  # the current base lr (changed by the schedule)
         self.fused_step = True  # clipping + Adam in one C++ call where it applies (False: PyTorch's)
@@ -207,10 +211,15 @@ class PPOUpdater:
             self.lr = min(self.cfg.lr_max, self.lr * 1.5)
 
     # ------------------------------------------------------------------ update
-    def update(self, batches: list[TaskBatch]) -> dict[str, float]:
+    def update(self, batches: list[TaskBatch], value_only: bool = False) -> dict[str, float]:
         """One iteration's epochs of minibatch steps on ``batches`` (per task ``(N_i, ...)``; a rank's
-        own samples in a data-parallel run); the mean loss parts, explained variance, last gradient norm."""
+        own samples in a data-parallel run); the mean loss parts, explained variance, last gradient norm.
+        ``value_only``: step only the value function's parameters (the model's ``value_modules``; the
+        others' gradients are dropped before clipping, so Adam leaves them and their state untouched):
+        the action distribution after the update is exactly the one before it."""
         cfg = self.cfg
+        if value_only and not self.has_value_params:
+            raise ValueError(f"{type(self.policy).__name__} has no value-only parameters to train in a value warm-up")
         shard = Shard(self.comm, batches, self.envs) if self.comm.world > 1 else None
         generator = shard.generator() if shard is not None else None
         sizes = torch.tensor(shard.global_sizes if shard is not None else [b.obs.shape[0] for b in batches])
@@ -227,6 +236,9 @@ class PPOUpdater:
                     parts = self._minibatch_gradient(make_minibatch(batches, idx, offsets))
                 else:
                     parts = self._shard_gradient(batches, shard, idx)
+                if value_only:
+                    for p in self.policy_params:
+                        p.grad = None
                 grad_norm = self._clip_and_step()
                 for k, v in parts.items():
                     sums[k] = sums.get(k, 0.0) + float(v)
@@ -242,7 +254,8 @@ class PPOUpdater:
         if shard is not None:
             shard.finish(generator)
         stats = {k: v / steps for k, v in sums.items()}
-        self._adapt_lr(stats["approx_kl"])
+        if not value_only:  # a warm-up's KL is 0 by construction: it says nothing about the step size
+            self._adapt_lr(stats["approx_kl"])
         values = torch.cat([b.values for b in batches]) if shard is None else shard.values
         returns = torch.cat([b.returns for b in batches]) if shard is None else shard.returns
         stats["explained_variance"] = explained_variance(values, returns)
