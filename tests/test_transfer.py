@@ -225,30 +225,41 @@ def test_zero_shot_takes_no_cell_from_an_unfinished_run_and_resumes(tmp_path, ca
     assert len(tool.read_cells(cells_path)) == len(cells)
 
 
-def test_a_variant_is_evaluated_only_when_named_and_gets_its_own_column(tmp_path):
-    """``--method nervenet_roles`` reads the ``c6-nervenet-roles`` run; the table shows its column once
-    it has cells, and a plain ``zero-shot`` neither waits for it nor evaluates it."""
+def test_the_adopted_variant_fills_the_papers_column_and_another_is_evaluated_only_when_named(tmp_path, capsys):
+    """On the Centipedes the paper's NerveNet column comes from ``c6-nervenet-roles``: a plain ``zero-shot``
+    evaluates it there (and waits for the adopted TreeNet), never for the Snakes, and does not wait for
+    the contact-observation variant, which only ``--method nervenet_contacts`` evaluates. Columns of
+    other variants appear only once they have cells."""
     tool = transfer_tool()
     run = _tiny_run(tmp_path, "nervenet", "Centipede-6", role_embedding=True)
     run.rename(tmp_path / "c6-nervenet-roles")
     (tmp_path / "c6-nervenet-roles" / "finished.json").write_text("{}")
     argv = ["zero-shot", "--results", str(tmp_path), "--family", "Centipede", "--episodes", "1"]
     assert tool.main([*argv, "--method", "random"]) == 0
-    assert "NerveNet (roles)" not in (tmp_path / "zero_shot" / "table.md").read_text()
-    assert tool.main([*argv, "--method", "nervenet_roles"]) == 0
-    cells = [c for c in tool.read_cells(tmp_path / "zero_shot" / "cells.jsonl") if c["method"] == "nervenet_roles"]
+    assert tool.main(argv) == 0
+    out = capsys.readouterr().out
+    assert "c6-treenet-roles has not finished" in out and "c6-nervenet-contacts" not in out
+    cells = [c for c in tool.read_cells(tmp_path / "zero_shot" / "cells.jsonl") if c["method"] != "random"]
     source, _, targets, _, _ = tool.FAMILIES["Centipede"]
+    assert {c["method"] for c in cells} == {"nervenet_roles"}
     assert sorted(c["target"] for c in cells) == sorted([source, *targets])
     assert all(c["checkpoint"].startswith(str(tmp_path / "c6-nervenet-roles")) for c in cells)
-    table = (tmp_path / "zero_shot" / "table.md").read_text()
-    header = next(line for line in table.splitlines() if line.startswith("| task |"))
-    assert header.endswith("| NerveNet | NerveNet (roles) |")
+    lines = (tmp_path / "zero_shot" / "table.md").read_text().splitlines()
+    headers = [line for line in lines if line.startswith("| task |")]
+    assert headers == ["| task | Random | MLPAA | MLPP | TreeNet | NerveNet |"] * 2  # Centipede, Snake
+    c8 = next(line for line in lines if line.startswith(f"| {source} → Centipede-8 |")).strip("|").split("|")
+    nervenet = next(c for c in cells if c["target"] == "Centipede-8")
+    assert c8[5].strip() == tool._fmt(nervenet) + " [1674.9]" and "not yet run" in c8[4]
+    assert tool.main([*argv, "--method", "nervenet_contacts"]) == 0
+    assert "c6-nervenet-contacts has not finished" in capsys.readouterr().out
 
 
 def test_the_finetuning_summary_finds_where_a_trailing_mean_reaches_the_from_scratch_final_return(tmp_path):
     """From-scratch NerveNet on Snake-4 climbs 0, 10, ..., 190 (final: the mean of its last 10 rows, 145);
     a fine-tuned run that climbs 130, 140, ... first has a trailing mean (of up to 10 rows) of at least
-    145 at its 4th row (mean 145), step 4 * 512: a fifth of the from-scratch run's 20 * 512 steps."""
+    145 at its 4th row (mean 145), step 4 * 512: a fifth of the from-scratch run's 20 * 512 steps. A
+    pilot setting's runs (suffix ``-kla``) are judged against the same from-scratch run; a setting
+    without any run has no rows."""
     import json
 
     tool = transfer_tool()
@@ -266,6 +277,7 @@ def test_the_finetuning_summary_finds_where_a_trailing_mean_reaches_the_from_scr
     write("s4-ft-nervenet", [130.0 + 10.0 * k for k in range(20)])
     write("s4-ft-mlpaa", [1.0] * 5)  # its from-scratch MLP has not finished
     write("s4-scratch-mlp", [50.0] * 3, done=False)
+    write("s4-ft-nervenet-kla", [100.0] * 12 + [150.0] * 10)  # trailing mean 145 at its 21st row
     assert tool.trailing_means([1.0, 3.0, 5.0], window=2) == [1.0, 2.0, 4.0]
     table = tool.curves(tmp_path, plot=False).read_text()
     row = {line.split(" | ")[1]: line.strip("| ").split(" | ") for line in table.splitlines()[2:]}
@@ -273,3 +285,6 @@ def test_the_finetuning_summary_finds_where_a_trailing_mean_reaches_the_from_scr
     assert row["s4-scratch-nervenet"][2:4] == ["145.0", "5.80"]
     assert row["s4-ft-mlpaa"][4] == "from-scratch run not finished"
     assert row["c8-ft-nervenet"][2] == "not yet run"
+    assert row["s4-ft-nervenet-kla"][2:6] == ["150.0", "6.00", f"{21 * 512} (goal 145.0)", "1.050"]
+    assert row["s4-ft-mlpp-kla"][2] == "not yet run"
+    assert not any(name.endswith("-lowlr") for name in row)

@@ -46,10 +46,15 @@ FAMILIES = {  # source body, its run-name prefix, the zero-shot targets, the fin
     "Snake": ("Snake-3", "s3", ["Snake-4", "Snake-5", "Snake-6"], "Snake-4", "s4"),
 }  # fmt: skip
 METHODS = ("random", "mlpaa", "mlpp", "treenet", "nervenet")
-# Variants beside the paper's columns, evaluated only when named (``--method``) and shown only once measured:
-# NerveNet with the original's node embedding of each joint's kind (run ``<prefix>-nervenet-roles``), and
-# with that embedding and each joint's contact forces, the original's node input in full (``<prefix>-nervenet-contacts``).
-VARIANTS = ("nervenet_roles", "nervenet_contacts")
+# Variants beside the paper's columns, evaluated only when named (``--method``): NerveNet and TreeNet with
+# the original's node embedding of each joint's kind (runs ``<prefix>-nervenet-roles``, ``-treenet-roles``),
+# and NerveNet with that embedding and each joint's contact forces, the original's node input in full
+# (``<prefix>-nervenet-contacts``).
+VARIANTS = ("nervenet_roles", "treenet_roles", "nervenet_contacts")
+# The method whose cells fill each of the paper's columns, per family. On the Centipedes the graph models
+# carry the joint-role embedding: the pilot c6-nervenet-roles passed the rule written before its result
+# (docs/TRANSFER.md), so NerveNet and TreeNet alike were trained with it; the runs without it stay beside.
+ADOPTED = {"Centipede": {"treenet": "treenet_roles", "nervenet": "nervenet_roles"}, "Snake": {}}
 LABELS = {
     "random": "Random",
     "mlpaa": "MLPAA",
@@ -58,8 +63,21 @@ LABELS = {
     "nervenet": "NerveNet",
     "mlp": "MLP",
     "nervenet_roles": "NerveNet (roles)",
+    "treenet_roles": "TreeNet (roles)",
     "nervenet_contacts": "NerveNet (roles + contacts)",
 }
+
+
+def columns(family: str) -> list[tuple[str, str]]:
+    """``(label, method)`` of a family's zero-shot table: the paper's five columns from the adopted
+    methods, then every other graph-model variant of the family (shown once it has a cell)."""
+    adopted = ADOPTED[family]
+    main = [(LABELS[m], adopted.get(m, m)) for m in METHODS]
+    used = {m for _, m in main}
+    rest = [m for m in ("treenet", "nervenet", *VARIANTS) if m not in used]
+    return main + [(LABELS[m] + (" without the embedding" if m in adopted else ""), m) for m in rest]
+
+
 # The paper's zero-shot average reward over 100 episodes (its Table 1 / figure, quoted in issue 20).
 PAPER = {
     ("Centipede-6", "Centipede-8"): (-45.8, 21.1, -191.4, 320.8, 1674.9),
@@ -136,7 +154,8 @@ def zero_shot(results: Path, episodes: int, families: list[str], methods: list[s
     done = {cell_key(c) for c in read_cells(cells_path)}
     for family in families:
         source, prefix, targets, _, _ = FAMILIES[family]
-        graph = ("treenet", "nervenet", *(v for v in VARIANTS if methods and v in methods))
+        named = (v for v in VARIANTS if methods and v in methods)
+        graph = tuple(dict.fromkeys(("treenet", "nervenet", *ADOPTED[family].values(), *named)))
         todo = [(source, m) for m in ("random", "mlp", *graph)] + [
             (t, m) for t in targets for m in (*METHODS, *graph[2:])
         ]
@@ -165,34 +184,33 @@ def _fmt(cell: dict | None) -> str:
 
 
 def table_markdown(cells: list[dict], episodes: int) -> str:
-    """The zero-shot table in the paper's form (ours: mean ± std return and metres per episode; the
-    paper's figure in brackets) and the pretrained returns; missing cells read "not yet run"."""
+    """The zero-shot tables in the paper's form, one per family (ours: mean ± std return and metres per
+    episode; the paper's figure in brackets under its five columns), each with the pretrained returns on
+    the source body; a variant without any cell is left out, a missing cell reads "not yet run"."""
     got = {(c["source"], c["target"], c["method"]): c for c in cells if c["episodes"] == episodes}
-    extra = tuple(v for v in VARIANTS if any(m == v for _, _, m in got))
-    columns = (*METHODS, *extra)
     lines = [f"Zero-shot: mean ± std return over {episodes} deterministic episodes (metres per episode); "
-             "[the paper's figure].", "",
-             "| task | " + " | ".join(LABELS[m] for m in columns) + " |", "|---|" + "---|" * len(columns)]  # fmt: skip
-    for source, _, targets, _, _ in FAMILIES.values():
+             "[the paper's figure]."]  # fmt: skip
+    for family, (source, _, targets, _, _) in FAMILIES.items():
+        cols = [(label, m) for i, (label, m) in enumerate(columns(family))
+                if i < len(METHODS) or any(k[0] == source and k[2] == m for k in got)]  # fmt: skip
+        lines += ["", f"**{family}** (from {source})", "",
+                  "| task | " + " | ".join(label for label, _ in cols) + " |", "|---|" + "---|" * len(cols)]  # fmt: skip
         for target in targets:
             paper = PAPER.get((source, target))
-            row = [
-                f"{_fmt(got.get((source, target, m)))}" + (f" [{paper[i]}]" if paper and i < len(paper) else "")
-                for i, m in enumerate(columns)
-            ]
+            row = [_fmt(got.get((source, target, m))) + (f" [{paper[i]}]" if paper and i < len(METHODS) else "")
+                   for i, (_, m) in enumerate(cols)]  # fmt: skip
             lines.append(f"| {source} → {target} | " + " | ".join(row) + " |")
-    own = ("random", "mlp", "treenet", "nervenet", *extra)
-    lines += [
-        "",
-        "Pretrained, on the source body itself:",
-        "",
-        "| body | " + " | ".join(LABELS[m] for m in own) + " |",
-        "|---|" + "---|" * len(own),
-    ]
-    for source, *_ in FAMILIES.values():
+        own = [("MLP", "mlp") if m == "mlpaa" else (label, m) for label, m in cols if m != "mlpp"]
         paper = PAPER_PRETRAINED.get(source, {})
-        row = [_fmt(got.get((source, source, m))) + (f" [{paper[m]}]" if m in paper else "") for m in own]
-        lines.append(f"| {source} | " + " | ".join(row) + " |")
+        model = [
+            m.split("_")[0] if i < len(METHODS) - 1 else None for i, (_, m) in enumerate(own)
+        ]  # the paper's columns
+        row = [
+            _fmt(got.get((source, source, m))) + (f" [{paper[b]}]" if b in paper else "")
+            for (_, m), b in zip(own, model)
+        ]
+        lines += ["", "| pretrained, on the source body | " + " | ".join(label for label, _ in own) + " |",
+                  "|---|" + "---|" * len(own), f"| {source} | " + " | ".join(row) + " |"]  # fmt: skip
     return "\n".join(lines) + "\n"
 
 
@@ -257,6 +275,30 @@ def reach_step(rows: list[tuple[int, float, float]], goal: float) -> int | None:
     return next((step for (step, _, _), m in zip(rows, means) if m >= goal), None)
 
 
+# Fine-tuning settings: the suffix of the runs fine-tuned with each (configs/campaigns/transfer_finetune.yaml):
+# the project's PPO settings, and the Snake-4 pilot's value warm-up + adaptive lr / + lr 3e-5 (docs/TRANSFER.md).
+SETTINGS = ("", "-kla", "-lowlr")
+
+
+def _curve_row(run: Path, body: str, scratch_run: Path) -> str:
+    """One run's row of the fine-tuning summary (see :func:`curves`)."""
+    rows = metrics(run, body)
+    scratch = metrics(scratch_run, body) if finished(scratch_run) else []
+    if not rows:
+        return f"| {body} | {run.name} | not yet run | | | | |"
+    final = sum(r for _, r, _ in rows[-WINDOW:]) / len(rows[-WINDOW:])
+    dist = sum(d for _, _, d in rows[-WINDOW:]) / len(rows[-WINDOW:])
+    reach, share = "—", "—"
+    if "-ft-" in run.name:
+        reach = "from-scratch run not finished"
+        if scratch:
+            goal = sum(r for _, r, _ in scratch[-WINDOW:]) / len(scratch[-WINDOW:])
+            hit = reach_step(rows, goal)
+            reach = f"{hit} (goal {goal:.1f})" if hit is not None else f"not reached (goal {goal:.1f})"
+            share = f"{hit / scratch[-1][0]:.3f}" if hit is not None else "—"
+    return f"| {body} | {run.name} | {final:.1f} | {dist:.2f} | {reach} | {share} | {rows[-1][0]} |"
+
+
 def curves(results: Path, plot: bool = True) -> Path:
     """Fine-tuning vs from scratch, as a Markdown table and the curves (tools/plot_runs.py) as PNGs beside it.
 
@@ -271,34 +313,23 @@ def curves(results: Path, plot: bool = True) -> Path:
              "steps to the from-scratch final return | ÷ the from-scratch run's steps | total steps |",
              "|---|---|---|---|---|---|---|"]  # fmt: skip
     for _, _, _, body, prefix in FAMILIES.values():
-        runs = [
-            results / f"{prefix}-{kind}"
-            for kind in ("ft-nervenet", "ft-mlpaa", "ft-mlpp", "scratch-nervenet", "scratch-mlp")
-        ]
-        for run in runs:
-            rows = metrics(run, body)
-            scratch_run = results / f"{prefix}-scratch-{'nervenet' if 'nervenet' in run.name else 'mlp'}"
-            scratch = metrics(scratch_run, body) if finished(scratch_run) else []
-            if not rows:
-                lines.append(f"| {body} | {run.name} | not yet run | | | | |")
-                continue
-            final = sum(r for _, r, _ in rows[-WINDOW:]) / len(rows[-WINDOW:])
-            dist = sum(d for _, _, d in rows[-WINDOW:]) / len(rows[-WINDOW:])
-            reach, share = "—", "—"
-            if "ft" in run.name:
-                reach = "from-scratch run not finished"
-                if scratch:
-                    goal = sum(r for _, r, _ in scratch[-WINDOW:]) / len(scratch[-WINDOW:])
-                    hit = reach_step(rows, goal)
-                    reach = f"{hit} (goal {goal:.1f})" if hit is not None else f"not reached (goal {goal:.1f})"
-                    share = f"{hit / scratch[-1][0]:.3f}" if hit is not None else "—"
-            lines.append(f"| {body} | {run.name} | {final:.1f} | {dist:.2f} | {reach} | {share} | {rows[-1][0]} |")
-        existing = [str(r) for r in runs if (r / "metrics.jsonl").is_file()]
-        if plot and existing:
-            png = out / f"{prefix}.png"
-            subprocess.run(
-                [sys.executable, str(REPO / "tools" / "plot_runs.py"), *existing, "--out", str(png)], check=False
-            )
+        scratch_runs = [results / f"{prefix}-scratch-{m}" for m in ("nervenet", "mlp")]
+        for setting in SETTINGS:
+            runs = [results / f"{prefix}-ft-{m}{setting}" for m in ("nervenet", "mlpaa", "mlpp")]
+            if setting and not any(r.is_dir() for r in runs):
+                continue  # a pilot setting this body was not fine-tuned with
+            for run in runs + (scratch_runs if not setting else []):
+                lines.append(
+                    _curve_row(
+                        run, body, results / f"{prefix}-scratch-{'nervenet' if 'nervenet' in run.name else 'mlp'}"
+                    )
+                )
+            existing = [str(r) for r in runs + scratch_runs if (r / "metrics.jsonl").is_file()]
+            if plot and existing:
+                png = out / f"{prefix}{setting}.png"
+                subprocess.run(
+                    [sys.executable, str(REPO / "tools" / "plot_runs.py"), *existing, "--out", str(png)], check=False
+                )
     path = out / "summary.md"
     path.write_text("\n".join(lines) + "\n")
     print(f"wrote {path}")
