@@ -193,11 +193,15 @@ def test_the_shipped_policies_load_and_drive_every_walker(name):
 
 
 def test_the_shipped_centipede6_nervenet_drives_its_own_body_and_longer_ones():
-    """checkpoints/centipede6-nervenet.pt (docs/TRANSFER.md) loads through the safe loader, is the 2M-step
-    Centipede-6 run, and acts on Centipede-6 and on bodies it never saw."""
-    path = Path(__file__).resolve().parent.parent / "checkpoints" / "centipede6-nervenet.pt"
-    policy = load_policy(path)
+    """checkpoints/centipede6-nervenet.pt (docs/TRANSFER.md) loads through the safe loader, is the adopted
+    2M-step Centipede-6 run (the joint-role embedding on), the same weights as its run's last checkpoint,
+    and acts on Centipede-6 and on bodies it never saw."""
+    repo = Path(__file__).resolve().parent.parent
+    policy = load_policy(repo / "checkpoints" / "centipede6-nervenet.pt")
     assert policy.global_step == 2_000_000 and [m.name for m in policy.morphologies] == ["Centipede-6"]
+    assert policy.config.model.role_embedding
+    run = load_policy(repo / "results" / "transfer" / "c6-nervenet-roles")
+    assert all(torch.equal(a, b) for a, b in zip(policy.policy.state_dict().values(), run.policy.state_dict().values()))
     for body in ("Centipede-6", "Centipede-8", "CpCentipede-10"):
         env = gymnasium.make(mtnerve.env_id(body))
         obs, _ = env.reset(seed=0)
