@@ -142,6 +142,10 @@ class TrainConfig:
 
     total_steps: environment steps summed over all bodies; rounded up to whole control steps of
         every environment (a multiple of ``env.num_envs``).
+    init_fresh: with ``--init-from``, the parameters (names or module prefixes, e.g. ``[log_std]``)
+        not copied from the checkpoint: they start at their fresh initialisation (for ``log_std``,
+        ``model.init_log_std``, so a fine-tuned policy explores as a new one does). A name that
+        matches no parameter of the model is refused. A run without ``--init-from`` ignores it.
     checkpoint_every: iterations between checkpoints (one is always written at the end).
     keep_checkpoints: how many of the newest checkpoints stay on disk.
     seed: seeds the weights, the action noise, the minibatch order and each environment's resets.
@@ -175,6 +179,7 @@ class TrainConfig:
 
     total_steps: int = 1_000_000
     seed: int = 0
+    init_fresh: list[str] = field(default_factory=list)
     torch_threads: int = 1
     rollout_threads: int = 1
     env_threads: int = 1

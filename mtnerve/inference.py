@@ -10,6 +10,7 @@ is an unseen body, which only the graph models (NerveNet, TreeNet) can drive.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -223,7 +224,9 @@ def _source_key(key: str, per_task: tuple[str, ...], source: list[int | None]) -
     return key
 
 
-def init_from_checkpoint(policy: Policy, path: str | Path, obs_normalizer: Any = None) -> WeightTransfer:
+def init_from_checkpoint(
+    policy: Policy, path: str | Path, obs_normalizer: Any = None, keep_fresh: Sequence[str] = ()
+) -> WeightTransfer:
     """Start ``policy`` (and ``obs_normalizer``) from a checkpoint's weights, for fine-tuning (``--init-from``).
 
     The models must be of the same kind and sizes (the checkpoint's ``model`` config equal to the one
@@ -232,7 +235,9 @@ def init_from_checkpoint(policy: Policy, path: str | Path, obs_normalizer: Any =
     NerveNet's value MLPs, the MLP baselines' per-body layers) are matched **by body**: new task ``j``
     takes the entries of the checkpoint task whose body has the same structure, preferring the same
     name, whatever its index; a body the checkpoint has not seen keeps its fresh init, listed in
-    ``skipped``. Normaliser statistics are per node type and feature, so they transfer to any body.
+    ``skipped``. ``keep_fresh``: parameter names or module prefixes (``log_std``) never copied, which
+    keep their fresh init too; one that names no parameter of ``policy`` is refused. Normaliser
+    statistics are per node type and feature, so they transfer to any body.
     """
     from mtnerve.checkpoint import CheckpointError
 
@@ -247,12 +252,20 @@ def init_from_checkpoint(policy: Policy, path: str | Path, obs_normalizer: Any =
             pairs = ", ".join(f"model.{k}: checkpoint {saved.get(k)!r} vs config {now.get(k)!r}" for k in diff)
             raise CheckpointError(f"{ckpt['path']}: --init-from needs the same model ({pairs})")
     own = policy.state_dict()
+
+    def fresh(key: str) -> bool:
+        return any(key == k or key.startswith(k + ".") for k in keep_fresh)
+
+    unknown = [k for k in keep_fresh if not any(key == k or key.startswith(k + ".") for key in own)]
+    if unknown:
+        raise ValueError(f"train.init_fresh: {', '.join(unknown)} names no parameter of this {type(policy).__name__} "
+                         f"(its parameters start with: {', '.join(sorted({k.split('.')[0] for k in own}))})")  # fmt: skip
     saved = ckpt["policy"]
     source = _task_sources(policy.morphologies, ckpt["bodies"])
     take = {}
     for key, value in own.items():
         src = _source_key(key, policy.per_task, source)
-        if src is not None and src in saved and saved[src].shape == value.shape:
+        if src is not None and src in saved and saved[src].shape == value.shape and not fresh(key):
             take[key] = saved[src]
     if not take:
         raise CheckpointError(

@@ -297,7 +297,7 @@ def start_fresh(run: Run, init_from: str | Path | None, created: bool) -> None:
     if init_from is None:
         return
     try:
-        report = init_from_checkpoint(run.policy, init_from, run.obs_norm)
+        report = init_from_checkpoint(run.policy, init_from, run.obs_norm, keep_fresh=run.cfg.train.init_fresh)
     except Exception:
         if created and run.comm.main and not any(run.run_dir.iterdir()):
             run.run_dir.rmdir()  # a refused --init-from leaves no run behind

@@ -167,6 +167,31 @@ def test_init_from_checkpoint_maps_per_task_weights_by_body_not_by_index(trained
     torch.testing.assert_close(got.value[0], want.value[0])
 
 
+def test_init_from_checkpoint_keeps_the_named_parameters_fresh_and_refuses_a_name_it_lacks(trained):
+    """``keep_fresh=("log_std",)``: the same body's model takes every weight but the log std, which stays
+    at ``model.init_log_std`` (the means equal the trained model's, the noise a new model's); a name
+    that matches no parameter is refused, naming it."""
+    from mtnerve.inference import init_from_checkpoint
+    from mtnerve.models import build_model
+    from mtnerve.ppo.normalizer import ObsNormalizer
+
+    run, _ = trained
+    loaded = load_policy(run)
+    wolf = Morphology.from_xml(WALKER_SPECS["Wolf"].xml_path, name="Wolf")
+    fresh = build_model(loaded.config.model, [wolf])
+    norm = ObsNormalizer()
+    report = init_from_checkpoint(fresh, run, norm, keep_fresh=("log_std",))
+    assert report.skipped and all(k.split(".")[0] == "log_std" for k in report.skipped)
+    x = norm.normalize(torch.from_numpy(random_obs(wolf, 5)), wolf)
+    with torch.inference_mode():
+        got, want = fresh([x], [0]), loaded.policy([x], [1])
+    torch.testing.assert_close(got.mean[0], want.mean[0])
+    assert torch.all(got.log_std[0] == loaded.config.model.init_log_std)
+    assert not torch.equal(got.log_std[0], want.log_std[0])
+    with pytest.raises(ValueError, match="train.init_fresh: log_sigma names no parameter"):
+        init_from_checkpoint(build_model(loaded.config.model, [wolf]), run, keep_fresh=("log_sigma",))
+
+
 def test_init_from_that_would_copy_nothing_is_refused_and_leaves_no_run(trained, tmp_path):
     """An MLP has no weights shared across bodies: fine-tuning one on a body it never saw would train
     from scratch under a name that says otherwise, so it is refused before a run is written."""

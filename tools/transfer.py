@@ -276,8 +276,9 @@ def reach_step(rows: list[tuple[int, float, float]], goal: float) -> int | None:
 
 
 # Fine-tuning settings: the suffix of the runs fine-tuned with each (configs/campaigns/transfer_finetune.yaml):
-# the project's PPO settings, and the Snake-4 pilot's value warm-up + adaptive lr / + lr 3e-5 (docs/TRANSFER.md).
-SETTINGS = ("", "-kla", "-lowlr")
+# the project's PPO settings, and the Snake-4 pilot's value warm-up + adaptive lr / + lr 3e-5 / + a fresh
+# log std (docs/TRANSFER.md).
+SETTINGS = ("", "-kla", "-lowlr", "-std")
 
 
 def _curve_row(run: Path, body: str, scratch_run: Path) -> str:

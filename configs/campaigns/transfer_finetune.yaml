@@ -11,6 +11,8 @@ runs:
   # network starts fresh. Each setting below is applied to all three fine-tuned methods alike:
   #   -kla:   10 value warm-up iterations, then NerveNet's adaptive lr (target KL 0.01) from 3e-4
   #   -lowlr: 10 value warm-up iterations, then the linear schedule from 3e-5 (a tenth)
+  #   -std:   10 value warm-up iterations, the log std restarted at its fresh value (train.init_fresh=[log_std],
+  #           exploring as a new policy does), the project's lr schedule (added after -kla's first 120k steps)
   # The Centipede-8 runs after them take the setting the pilot's rule (written in docs/TRANSFER.md
   # before its result) picks; the Snake-4 runs without a suffix stay as measured.
   - {name: s4-ft-nervenet-kla, config: configs/snake3_nervenet.yaml, seed: 0, overrides: ['env.walkers=[Snake-4]', 'train.total_steps=500000', 'ppo.value_warmup_iterations=10', 'ppo.lr_schedule=kl_adaptive', 'ppo.target_kl=0.01'], init_from: results/transfer/s3-nervenet}
@@ -19,6 +21,9 @@ runs:
   - {name: s4-ft-nervenet-lowlr, config: configs/snake3_nervenet.yaml, seed: 0, overrides: ['env.walkers=[Snake-4]', 'train.total_steps=500000', 'ppo.value_warmup_iterations=10', 'ppo.lr=3.0e-5'], init_from: results/transfer/s3-nervenet}
   - {name: s4-ft-mlpaa-lowlr, config: configs/snake3_mlp.yaml, seed: 0, overrides: ['env.walkers=[Snake-4]', 'train.total_steps=500000', 'ppo.value_warmup_iterations=10', 'ppo.lr=3.0e-5'], init_from: results/transfer/init/s4-mlpaa}
   - {name: s4-ft-mlpp-lowlr, config: configs/snake3_mlp.yaml, seed: 0, overrides: ['env.walkers=[Snake-4]', 'train.total_steps=500000', 'ppo.value_warmup_iterations=10', 'ppo.lr=3.0e-5'], init_from: results/transfer/init/s4-mlpp}
+  - {name: s4-ft-nervenet-std, config: configs/snake3_nervenet.yaml, seed: 0, overrides: ['env.walkers=[Snake-4]', 'train.total_steps=500000', 'ppo.value_warmup_iterations=10', 'train.init_fresh=[log_std]'], init_from: results/transfer/s3-nervenet}
+  - {name: s4-ft-mlpaa-std, config: configs/snake3_mlp.yaml, seed: 0, overrides: ['env.walkers=[Snake-4]', 'train.total_steps=500000', 'ppo.value_warmup_iterations=10', 'train.init_fresh=[log_std]'], init_from: results/transfer/init/s4-mlpaa}
+  - {name: s4-ft-mlpp-std, config: configs/snake3_mlp.yaml, seed: 0, overrides: ['env.walkers=[Snake-4]', 'train.total_steps=500000', 'ppo.value_warmup_iterations=10', 'train.init_fresh=[log_std]'], init_from: results/transfer/init/s4-mlpp}
   - {name: c8-ft-nervenet, config: configs/centipede6_nervenet.yaml, seed: 0, overrides: ['env.walkers=[Centipede-8]', 'train.total_steps=1000000', 'model.role_embedding=true'], init_from: results/transfer/c6-nervenet-roles}
   - {name: c8-ft-mlpaa, config: configs/centipede6_mlp.yaml, seed: 0, overrides: ['env.walkers=[Centipede-8]', 'train.total_steps=1000000'], init_from: results/transfer/init/c8-mlpaa}
   - {name: c8-ft-mlpp, config: configs/centipede6_mlp.yaml, seed: 0, overrides: ['env.walkers=[Centipede-8]', 'train.total_steps=1000000'], init_from: results/transfer/init/c8-mlpp}
