@@ -253,10 +253,10 @@ def init_from_checkpoint(
             raise CheckpointError(f"{ckpt['path']}: --init-from needs the same model ({pairs})")
     own = policy.state_dict()
 
-    def fresh(key: str) -> bool:
-        return any(key == k or key.startswith(k + ".") for k in keep_fresh)
+    def under(key: str, name: str) -> bool:  # parameter ``key`` is ``name`` or inside the module ``name``
+        return key == name or key.startswith(name + ".")
 
-    unknown = [k for k in keep_fresh if not any(key == k or key.startswith(k + ".") for key in own)]
+    unknown = [k for k in keep_fresh if not any(under(key, k) for key in own)]
     if unknown:
         raise ValueError(f"train.init_fresh: {', '.join(unknown)} names no parameter of this {type(policy).__name__} "
                          f"(its parameters start with: {', '.join(sorted({k.split('.')[0] for k in own}))})")  # fmt: skip
@@ -265,7 +265,12 @@ def init_from_checkpoint(
     take = {}
     for key, value in own.items():
         src = _source_key(key, policy.per_task, source)
-        if src is not None and src in saved and saved[src].shape == value.shape and not fresh(key):
+        if (
+            src is not None
+            and src in saved
+            and saved[src].shape == value.shape
+            and not any(under(key, k) for k in keep_fresh)
+        ):
             take[key] = saved[src]
     if not take:
         raise CheckpointError(
