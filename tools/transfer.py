@@ -202,13 +202,10 @@ def table_markdown(cells: list[dict], episodes: int) -> str:
             lines.append(f"| {source} → {target} | " + " | ".join(row) + " |")
         own = [("MLP", "mlp") if m == "mlpaa" else (label, m) for label, m in cols if m != "mlpp"]
         paper = PAPER_PRETRAINED.get(source, {})
-        model = [
-            m.split("_")[0] if i < len(METHODS) - 1 else None for i, (_, m) in enumerate(own)
-        ]  # the paper's columns
-        row = [
-            _fmt(got.get((source, source, m))) + (f" [{paper[b]}]" if b in paper else "")
-            for (_, m), b in zip(own, model)
-        ]
+        row = []
+        for i, (_, m) in enumerate(own):  # the paper's figure under its own four columns (by model)
+            figure = paper.get(m.split("_")[0]) if i < len(METHODS) - 1 else None
+            row.append(_fmt(got.get((source, source, m))) + (f" [{figure}]" if figure else ""))
         lines += ["", "| pretrained, on the source body | " + " | ".join(label for label, _ in own) + " |",
                   "|---|" + "---|" * len(own), f"| {source} | " + " | ".join(row) + " |"]  # fmt: skip
     return "\n".join(lines) + "\n"
