@@ -21,7 +21,7 @@ from torch import Tensor
 
 from mtnerve.checkpoint import load_checkpoint, restore_policy
 from mtnerve.config import Config
-from mtnerve.models.base import Body, Policy
+from mtnerve.models.base import Body, Policy, in_module
 from mtnerve.morphology import Morphology
 
 __all__ = ["LoadedPolicy", "UnsupportedBodyError", "WeightTransfer", "init_from_checkpoint", "load_policy"]
@@ -253,10 +253,7 @@ def init_from_checkpoint(
             raise CheckpointError(f"{ckpt['path']}: --init-from needs the same model ({pairs})")
     own = policy.state_dict()
 
-    def under(key: str, name: str) -> bool:  # parameter ``key`` is ``name`` or inside the module ``name``
-        return key == name or key.startswith(name + ".")
-
-    unknown = [k for k in keep_fresh if not any(under(key, k) for key in own)]
+    unknown = [k for k in keep_fresh if not any(in_module(key, k) for key in own)]
     if unknown:
         raise ValueError(f"train.init_fresh: {', '.join(unknown)} names no parameter of this {type(policy).__name__} "
                          f"(its parameters start with: {', '.join(sorted({k.split('.')[0] for k in own}))})")  # fmt: skip
@@ -269,7 +266,7 @@ def init_from_checkpoint(
             src is not None
             and src in saved
             and saved[src].shape == value.shape
-            and not any(under(key, k) for k in keep_fresh)
+            and not any(in_module(key, k) for k in keep_fresh)
         ):
             take[key] = saved[src]
     if not take:

@@ -64,7 +64,7 @@ class Policy(nn.Module, ABC):
 
     def is_value_parameter(self, name: str) -> bool:
         """Whether parameter ``name`` (as ``named_parameters`` gives it) belongs to :attr:`value_modules`."""
-        return any(name == m or name.startswith(m + ".") for m in self.value_modules)
+        return any(in_module(name, m) for m in self.value_modules)
 
     def resolve(self, body: Body) -> tuple[int | None, Morphology]:
         """``(task index or None, morphology)`` for a task index or a Morphology."""
@@ -74,6 +74,11 @@ class Policy(nn.Module, ABC):
                     return i, m
             return None, body
         return int(body), self.morphologies[int(body)]
+
+
+def in_module(key: str, module: str) -> bool:
+    """Whether parameter ``key`` (a ``named_parameters`` name) is ``module`` or lies inside it."""
+    return key == module or key.startswith(module + ".")
 
 
 def gaussian_log_prob(mean: Tensor, log_std: Tensor, action: Tensor) -> Tensor:
