@@ -180,7 +180,7 @@ def restore_policy(ckpt: dict[str, Any] | str | Path):
     """``(policy, obs_normalizer or None, config)`` rebuilt from a checkpoint (dict or path), in eval mode."""
     if not isinstance(ckpt, dict):
         ckpt = load_checkpoint(ckpt)
-    cfg = config_from_dict(ckpt["config"])
+    cfg = config_from_dict(ckpt["config"], warn_ignored=False)
     bodies = task_morphologies(cfg.env, body_nodes=cfg.model.body_nodes)
     check_compatible(ckpt, cfg, bodies)
     policy = build_model(cfg.model, bodies)

@@ -532,15 +532,21 @@ def _bf16_propagation(m: ModelConfig) -> bool:
     return m.kind not in MLP_KINDS and variant in SUPPORTED
 
 
-def config_from_dict(data: dict[str, Any] | None, overrides: list[str] | None = None) -> Config:
-    """Build and validate a :class:`Config` from plain data (a parsed YAML file)."""
+def config_from_dict(
+    data: dict[str, Any] | None, overrides: list[str] | None = None, warn_ignored: bool = True
+) -> Config:
+    """Build and validate a :class:`Config` from plain data (a parsed YAML file).
+
+    ``warn_ignored`` warns about settings that have no effect in this configuration. A checkpoint's
+    saved config names every key, so a reader that only rebuilds its policy turns it off (the run was
+    warned when it started)."""
     data = apply_overrides(data or {}, overrides or [])
     cfg = _build(Config, data, "")
     cfg.env.xml_files = [resolve_asset(x) for x in cfg.env.xml_files]
     _check_values(cfg)
-    for key, why in ignored_run_options(cfg, _given_keys(data, cfg)):
+    for key, why in ignored_run_options(cfg, _given_keys(data, cfg)) if warn_ignored else []:
         warnings.warn(f"{key} has no effect with {why}: the run trains the same as without it", stacklevel=2)
-    unused = ignored_options(cfg.model)
+    unused = ignored_options(cfg.model) if warn_ignored else []
     if unused:
         warnings.warn(
             f"model.{', model.'.join(unused)} {'has' if len(unused) == 1 else 'have'} no effect with "

@@ -153,7 +153,7 @@ def transfer_state(ckpt: dict[str, Any] | str | Path, body: str, method: str, *,
         raise CheckpointError(f"{ckpt.get('path', 'checkpoint')}: no task {source_body!r}; its bodies are {names}")
     data = copy.deepcopy(ckpt["config"])
     data["env"]["walkers"], data["env"]["xml_files"] = [body], []
-    new_cfg = config_from_dict(data)
+    new_cfg = config_from_dict(data, warn_ignored=False)
     (dst,) = task_morphologies(new_cfg.env, body_nodes=new_cfg.model.body_nodes)
     new = transfer_mlp(policy, task, dst, method, seed)
     return {

@@ -84,6 +84,26 @@ def test_loaded_policy_exposes_training_bodies_config_and_checkpoint(trained):
     assert loaded.task_of(Morphology.from_xml(WALKER_SPECS["Wolf"].xml_path, name="somewhere-else")) == 1
 
 
+def test_loading_a_checkpoint_does_not_repeat_the_runs_no_effect_warnings(trained):
+    """A checkpoint saved before a config key existed holds an incomplete section, which reads as keys a
+    person set, so rebuilding it as a config warns about each setting the run ignores; restoring its
+    policy (eval, sweeps, transfer) stays quiet and gives the same config."""
+    import warnings
+
+    from mtnerve.checkpoint import load_checkpoint, restore_policy
+    from mtnerve.config import config_from_dict
+
+    run, _ = trained
+    ckpt = load_checkpoint(next((run / "checkpoints").glob("*.pt")))
+    del ckpt["config"]["ppo"]["value_warmup_iterations"]  # as a checkpoint from before that key
+    with pytest.warns(UserWarning, match="has no effect"):
+        config_from_dict(ckpt["config"])
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        _, _, cfg = restore_policy(ckpt)
+    assert cfg == config_from_dict(ckpt["config"], warn_ignored=False)
+
+
 def test_only_graph_models_drive_an_unseen_body(trained):
     loaded = load_policy(trained[0])
     foreign = Morphology.from_xml(ASSETS / "walker2d_v5.xml")
