@@ -537,16 +537,26 @@ def config_from_dict(
 ) -> Config:
     """Build and validate a :class:`Config` from plain data (a parsed YAML file).
 
-    ``warn_ignored`` warns about settings that have no effect in this configuration. A checkpoint's
-    saved config names every key, so a reader that only rebuilds its policy turns it off (the run was
-    warned when it started)."""
+    ``warn_ignored`` warns about settings that have no effect in this configuration. A reader that only
+    rebuilds a checkpoint's policy turns it off: the run was warned when it started, and a config saved
+    before a key existed would read as if a person had set every one of its keys."""
     data = apply_overrides(data or {}, overrides or [])
     cfg = _build(Config, data, "")
     cfg.env.xml_files = [resolve_asset(x) for x in cfg.env.xml_files]
     _check_values(cfg)
-    for key, why in ignored_run_options(cfg, _given_keys(data, cfg)) if warn_ignored else []:
-        warnings.warn(f"{key} has no effect with {why}: the run trains the same as without it", stacklevel=2)
-    unused = ignored_options(cfg.model) if warn_ignored else []
+    if warn_ignored:
+        _warn_ignored(cfg, data)
+    # Absolute (not resolved: a symlink keeps its name, which names the body), so a run's saved config,
+    # checkpoints and `mtnerve eval` work from any directory.
+    cfg.env.xml_files = [os.path.abspath(x) for x in cfg.env.xml_files]
+    return cfg
+
+
+def _warn_ignored(cfg: Config, data: dict[str, Any]) -> None:
+    """Warn (at :func:`config_from_dict`'s caller) about each given setting that has no effect in ``cfg``."""
+    for key, why in ignored_run_options(cfg, _given_keys(data, cfg)):
+        warnings.warn(f"{key} has no effect with {why}: the run trains the same as without it", stacklevel=3)
+    unused = ignored_options(cfg.model)
     if unused:
         warnings.warn(
             f"model.{', model.'.join(unused)} {'has' if len(unused) == 1 else 'have'} no effect with "
@@ -555,12 +565,8 @@ def config_from_dict(
             + (f", model.message={cfg.model.message!r}" if cfg.model.message != "mlp" else "")
             + ": the run trains the same model as without "
             + ("it" if len(unused) == 1 else "them"),
-            stacklevel=2,
+            stacklevel=3,
         )
-    # Absolute (not resolved: a symlink keeps its name, which names the body), so a run's saved config,
-    # checkpoints and `mtnerve eval` work from any directory.
-    cfg.env.xml_files = [os.path.abspath(x) for x in cfg.env.xml_files]
-    return cfg
 
 
 def check_world(cfg: Config, world: int) -> None:

@@ -262,12 +262,8 @@ def init_from_checkpoint(
     take = {}
     for key, value in own.items():
         src = _source_key(key, policy.per_task, source)
-        if (
-            src is not None
-            and src in saved
-            and saved[src].shape == value.shape
-            and not any(in_module(key, k) for k in keep_fresh)
-        ):
+        fresh = any(in_module(key, k) for k in keep_fresh)
+        if src is not None and src in saved and saved[src].shape == value.shape and not fresh:
             take[key] = saved[src]
     if not take:
         raise CheckpointError(
