@@ -288,3 +288,11 @@ def test_the_finetuning_summary_finds_where_a_trailing_mean_reaches_the_from_scr
     assert row["s4-ft-nervenet-kla"][2:6] == ["150.0", "6.00", f"{21 * 512} (goal 145.0)", "1.050"]
     assert row["s4-ft-mlpp-kla"][2] == "not yet run"
     assert not any(name.endswith("-lowlr") for name in row)
+    # thresholds add columns after the others: the trailing mean first reaches 150 at the 5th row
+    table = tool.curves(tmp_path, plot=False, thresholds=(150.0, 1000.0)).read_text()
+    assert table.splitlines()[0].endswith("| total steps | steps to 150 | steps to 1000 |")
+    row = {line.split(" | ")[1]: line.strip("| ").split(" | ") for line in table.splitlines()[2:]}
+    assert row["s4-ft-nervenet"][2:] == ["275.0", "11.00", "2048 (goal 145.0)", "0.200", "10240", f"{5 * 512}",
+                                         "not reached"]  # fmt: skip
+    not_run = next(line for line in table.splitlines() if "| c8-ft-nervenet |" in line)
+    assert not_run.count("|") == table.splitlines()[0].count("|") == 10  # every column, empty ones too

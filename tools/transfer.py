@@ -278,12 +278,12 @@ def reach_step(rows: list[tuple[int, float, float]], goal: float) -> int | None:
 SETTINGS = ("", "-kla", "-lowlr", "-std")
 
 
-def _curve_row(run: Path, body: str, scratch_run: Path) -> str:
+def _curve_row(run: Path, body: str, scratch_run: Path, thresholds: tuple[float, ...] = ()) -> str:
     """One run's row of the fine-tuning summary (see :func:`curves`)."""
     rows = metrics(run, body)
     scratch = metrics(scratch_run, body) if finished(scratch_run) else []
     if not rows:
-        return f"| {body} | {run.name} | not yet run | | | | |"
+        return f"| {body} | {run.name} | not yet run | | | | |" + " |" * len(thresholds)
     final = sum(r for _, r, _ in rows[-WINDOW:]) / len(rows[-WINDOW:])
     dist = sum(d for _, _, d in rows[-WINDOW:]) / len(rows[-WINDOW:])
     reach, share = "—", "—"
@@ -294,22 +294,26 @@ def _curve_row(run: Path, body: str, scratch_run: Path) -> str:
             hit = reach_step(rows, goal)
             reach = f"{hit} (goal {goal:.1f})" if hit is not None else f"not reached (goal {goal:.1f})"
             share = f"{hit / scratch[-1][0]:.3f}" if hit is not None else "—"
-    return f"| {body} | {run.name} | {final:.1f} | {dist:.2f} | {reach} | {share} | {rows[-1][0]} |"
+    at = [reach_step(rows, goal) for goal in thresholds]
+    extra = "".join(f" {'not reached' if s is None else s} |" for s in at)
+    return f"| {body} | {run.name} | {final:.1f} | {dist:.2f} | {reach} | {share} | {rows[-1][0]} |" + extra
 
 
-def curves(results: Path, plot: bool = True) -> Path:
+def curves(results: Path, plot: bool = True, thresholds: tuple[float, ...] = ()) -> Path:
     """Fine-tuning vs from scratch, as a Markdown table and the curves (tools/plot_runs.py) as PNGs beside it.
 
     Each run's final return and distance are the means of its last :data:`WINDOW` logged rows; a
     fine-tuned run reaches the from-scratch run's final return (of the same model family: NerveNet's
     for NerveNet, the MLP's for MLPAA and MLPP) at the first step where its own trailing mean of
     :data:`WINDOW` rows does, given also as a fraction of the from-scratch run's steps (the issue's
-    target for NerveNet: under one half)."""
+    target for NerveNet: under one half). Each of ``thresholds`` adds a column: the first step at which
+    the run's trailing mean reaches that return."""
     out = results / "finetune"
     out.mkdir(parents=True, exist_ok=True)
     lines = [f"| body | run | final return (last {WINDOW} rows) | final distance (m per episode) | "
-             "steps to the from-scratch final return | ÷ the from-scratch run's steps | total steps |",
-             "|---|---|---|---|---|---|---|"]  # fmt: skip
+             "steps to the from-scratch final return | ÷ the from-scratch run's steps | total steps |"
+             + "".join(f" steps to {g:g} |" for g in thresholds),
+             "|---|---|---|---|---|---|---|" + "---|" * len(thresholds)]  # fmt: skip
     for _, _, _, body, prefix in FAMILIES.values():
         scratch_runs = [results / f"{prefix}-scratch-{m}" for m in ("nervenet", "mlp")]
         for setting in SETTINGS:
@@ -319,7 +323,10 @@ def curves(results: Path, plot: bool = True) -> Path:
             for run in runs + (scratch_runs if not setting else []):
                 lines.append(
                     _curve_row(
-                        run, body, results / f"{prefix}-scratch-{'nervenet' if 'nervenet' in run.name else 'mlp'}"
+                        run,
+                        body,
+                        results / f"{prefix}-scratch-{'nervenet' if 'nervenet' in run.name else 'mlp'}",
+                        thresholds,
                     )
                 )
             existing = [str(r) for r in runs + scratch_runs if (r / "metrics.jsonl").is_file()]
@@ -505,6 +512,9 @@ def main(argv: list[str] | None = None) -> int:
                            help="only this method's cells (repeatable; mlp: the source MLP on its own body; "
                                 "nervenet_roles, nervenet_contacts: the <prefix>-nervenet-roles / -contacts "
                                 "runs, only when named)")  # fmt: skip
+        if name == "curves":
+            p.add_argument("--thresholds", type=float, nargs="+", default=[], metavar="R",
+                           help="add a column per return R: the first step whose trailing mean reaches it")  # fmt: skip
         if name == "reproduce":
             p.add_argument("--jobs", type=int, default=2, help="training runs at once (default 2)")
         if name == "prepare":
@@ -563,7 +573,7 @@ def main(argv: list[str] | None = None) -> int:
         zero_shot(args.results, args.episodes, args.family or list(FAMILIES), args.method)
         return 0
     if args.command == "curves":
-        curves(args.results)
+        curves(args.results, thresholds=tuple(args.thresholds))
         return 0
     return reproduce(args.results, args.jobs, args.episodes)
 
