@@ -14,9 +14,10 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 
 import gymnasium as gym
@@ -54,6 +55,10 @@ class EvalResult:
     generic: bool = (
         False  # mtnerve/Walker-v0 on an MJCF file with the default rule: no termination but non-finite states
     )
+    frame_skip: int | None = None  # physics steps per control step (None: not recorded)
+    termination: dict | None = None  # the fall rule's fields that are set ({}: no fall rule; None: not recorded)
+    run_options: dict = field(default_factory=dict)  # the run's env options for this body, the scales aside
+    env_options: dict = field(default_factory=dict)  # --env-option's, over the run's
     extra: dict = field(default_factory=dict)
 
     @property
@@ -81,7 +86,7 @@ class EvalResult:
         return float(np.std(self.distances))
 
     def to_dict(self) -> dict:
-        d = asdict(self)
+        d = _json_safe(asdict(self))  # Hopper's torso_z_range ends at inf, which strict JSON cannot write
         d.update(mean_return=self.mean_return, std_return=self.std_return, mean_length=self.mean_length,
                  std_length=self.std_length, mean_distance=self.mean_distance, std_distance=self.std_distance)  # fmt: skip
         return d
@@ -90,6 +95,20 @@ class EvalResult:
     def _mass_where(self) -> str:
         return "" if self.mass_bodies is None else f" on {', '.join(self.mass_bodies)}"
 
+    def options_text(self) -> str:
+        """The task the episodes ran, beyond the scales: ``frame skip 4 (control step 0.008 s); fall rule
+        max_abs_pitch=0.2, ...; the run's env options: ctrl_cost=0.1`` (and ``--env-option``'s, if any)."""
+        parts = []
+        if self.frame_skip is not None:
+            parts.append(f"frame skip {self.frame_skip} (control step {self.dt:g} s)")
+        if self.termination is not None:
+            rule = _options_text(self.termination, dotted=False)
+            parts.append(f"fall rule {rule}" if rule else "no fall rule")
+        parts.append(f"the run's env options: {_options_text(self.run_options) or 'none'}")
+        if self.env_options:
+            parts.append(f"--env-option: {_options_text(self.env_options)}")
+        return "; ".join(parts)
+
     def summary(self) -> str:
         n = len(self.returns)
         mode = "deterministic" if self.deterministic else "stochastic"
@@ -97,6 +116,7 @@ class EvalResult:
             f"env: {self.env} (mass x{self.mass_scale:g}{self._mass_where}, strength x{self.strength_scale:g}); "
             f"{n} episode{'s' if n != 1 else ''}, seed{'s' if n != 1 else ''} "
             f"{self.seeds[0]}{f'..{self.seeds[-1]}' if n != 1 else ''}, {mode} actions",
+            f"options:  {self.options_text()}",
             f"return:   {self.mean_return:10.2f} ± {self.std_return:.2f}",
             f"length:   {self.mean_length:10.1f} ± {self.std_length:.1f} steps",
             f"distance: {self.mean_distance:10.3f} ± {self.std_distance:.3f} m",
@@ -105,6 +125,57 @@ class EvalResult:
             "ends only at the time limit or on a non-finite state, so the return is mostly the alive bonus; "
             "a walker's own termination and costs come with --env mtnerve/Walker-<Name>-v0",
         ] if self.generic else []))  # fmt: skip
+
+
+def _value_text(value) -> str:
+    """An option's value as a config writes it: ``0.1``, ``[0.7, inf]``, ``{head_tip: 1.1}``, ``true``."""
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, float):
+        return f"{value:g}"
+    if isinstance(value, (list, tuple)):
+        return "[" + ", ".join(_value_text(v) for v in value) + "]"
+    if isinstance(value, dict):
+        return "{" + ", ".join(f"{k}: {_value_text(v)}" for k, v in value.items()) + "}"
+    return "null" if value is None else str(value)
+
+
+def _options_text(options: dict, dotted: bool = True) -> str:
+    """``{"frame_skip": 5, "termination": {"min_root_up": 0}}`` → ``frame_skip=5, termination.min_root_up=0``
+    (``dotted``: a mapping's entries by their dotted keys, as ``--env-option`` takes them)."""
+    items = []
+    for key, value in options.items():
+        if dotted and isinstance(value, dict) and value:
+            items += [f"{key}.{k}={_value_text(v)}" for k, v in value.items()]
+        else:
+            items.append(f"{key}={_value_text(value)}")
+    return ", ".join(items)
+
+
+def _json_safe(value):
+    """``value`` with every non-finite float as None (no bound), so that ``json.dumps`` writes strict JSON."""
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    if isinstance(value, dict):
+        return {k: _json_safe(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_json_safe(v) for v in value]
+    return value
+
+
+def _set_fields(rule: TerminationRule) -> dict:
+    """The fields of a fall rule that differ from the default (none of which ends an episode)."""
+    default = TerminationRule()
+    return {f.name: getattr(rule, f.name) for f in fields(rule) if getattr(rule, f.name) != getattr(default, f.name)}
+
+
+_SCALES = ("mass_scale", "mass_bodies", "strength_scale")  # an evaluation's own, never the run's
+
+
+def _run_options(policy: LoadedPolicy, name: str) -> dict:
+    """The run's environment options for the body ``name`` (``env.env_kwargs`` and its ``env.body_kwargs``), the
+    scales aside."""
+    return {k: v for k, v in policy.config.env.options(name).items() if k not in _SCALES}
 
 
 def make_eval_env(
@@ -136,8 +207,7 @@ def make_eval_env(
         name = Path(xml_file).stem
     else:
         name = (gym.registry[env_id].kwargs or {}).get("walker", "") if env_id in gym.registry else ""
-    scales = ("mass_scale", "mass_bodies", "strength_scale")
-    opts = {k: v for k, v in policy.config.env.options(name).items() if k not in scales}
+    opts = _run_options(policy, name)
     if env_options:
         check_env_options(env_options, "--env-option")
         opts.update(env_options)
@@ -263,6 +333,10 @@ def evaluate(
         model=policy.model_kind,
         dt=float(env.unwrapped.dt),
         generic=xml_file is not None and env.unwrapped.termination == TerminationRule(),
+        frame_skip=int(env.unwrapped.frame_skip),
+        termination=_set_fields(env.unwrapped.termination),
+        run_options=_run_options(policy, env.unwrapped.morphology.name),
+        env_options=dict(env_options or {}),
     )
 
 

@@ -15,21 +15,22 @@ from pathlib import Path
 from typing import Any
 
 
-def bar_names(names: list[str], width: int = 6) -> dict[str, str]:
-    """Each body's label in the progress bar: its first ``width`` characters, or the whole name for
-    every body where two of those prefixes would be the same (a dict keyed by label would drop one)."""
-    short = [name[:width] for name in names]
-    if len(set(short)) < len(short):
-        short = list(names)
-    return dict(zip(names, short))
-
-
 def bar_text(row: dict[str, Any], names: list[str]) -> str:
     """The progress bar's postfix for one metrics row: the metres per episode of each body that has
-    finished an episode, e.g. ``metres per episode: Hopper 0.21, Wolf 1.30`` (tqdm shows the speed)."""
-    short = bar_names(names)
-    metres = [f"{short[n]} {row[f'distance/{n}']:.2f}" for n in names if _number(row.get(f"distance/{n}"))]
+    finished an episode, by its whole name, e.g. ``metres per episode: HalfHumanoid 0.21, Wolf 1.30``
+    (tqdm shows the speed; a line wider than the terminal is cut at its end, not wrapped)."""
+    metres = [f"{n} {row[f'distance/{n}']:.2f}" for n in names if _number(row.get(f"distance/{n}"))]
     return "metres per episode: " + ", ".join(metres) if metres else "metres per episode: no episode finished yet"
+
+
+def plural(count: int, noun: str) -> str:
+    """``1 iteration``, ``2 iterations``, ``0 iterations``: a count with its noun, in the singular for one."""
+    return f"{count} {noun}" if count == 1 else f"{count} {noun}s"
+
+
+def done_text(global_step: int, iterations: int, run_dir: str | Path) -> str:
+    """The line that ends ``mtnerve train``: ``done: 2048 env steps in 1 iteration; run dir runs/x``."""
+    return f"done: {plural(global_step, 'env step')} in {plural(iterations, 'iteration')}; run dir {run_dir}"
 
 
 def summary(rows: list[dict[str, Any]], names: list[str], window: int) -> str:
@@ -71,4 +72,4 @@ def _number(x: Any) -> bool:
     return isinstance(x, (int, float)) and math.isfinite(x)
 
 
-__all__ = ["bar_names", "bar_text", "summary", "summary_from_metrics"]
+__all__ = ["bar_text", "done_text", "plural", "summary", "summary_from_metrics"]

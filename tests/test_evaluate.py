@@ -128,6 +128,49 @@ def test_eval_of_an_mjcf_file_says_its_env_is_the_generic_one(nervenet_run, caps
     assert got["dt"] == pytest.approx(0.008) and got["generic"] is False and {"std_length", "std_distance"} <= set(got)
 
 
+def _options_line(capsys, *argv: str) -> str:
+    assert run_eval(eval_args(*argv, "--episodes", "1", "--max-steps", "3")) == 0
+    return next(line for line in capsys.readouterr().out.splitlines() if line.startswith("options:"))
+
+
+def test_eval_header_names_the_frame_skip_the_fall_rule_and_the_options_over_the_bodys_defaults(nervenet_run, capsys):
+    """Without --json the text says which task the episodes ran: a walker's own frame skip and fall rule, the
+    generic env's lack of one, and what --env-option set over them."""
+    ckpt = ["--checkpoint", str(nervenet_run)]
+    hopper = _options_line(capsys, *ckpt, "--env", "mtnerve/Walker-Hopper-v0")
+    assert hopper == ("options:  frame skip 4 (control step 0.008 s); fall rule torso_z_range=[0.7, inf], "
+                      "max_abs_pitch=0.2, max_abs_state=100; the run's env options: none")  # fmt: skip
+    cheetah = ["--xml", str(ASSETS / "half_cheetah.xml")]
+    assert _options_line(capsys, *ckpt, *cheetah) == (
+        "options:  frame skip 4 (control step 0.04 s); no fall rule; the run's env options: none"
+    )
+    line = _options_line(capsys, *ckpt, *cheetah, "--env-option", "frame_skip=5",
+                         "--env-option", "termination.torso_z_range=[0.2,1.0]")  # fmt: skip
+    assert line == ("options:  frame skip 5 (control step 0.05 s); fall rule torso_z_range=[0.2, 1]; the run's env "
+                    "options: none; --env-option: frame_skip=5, termination.torso_z_range=[0.2, 1]")  # fmt: skip
+
+
+def test_eval_header_and_json_show_the_env_options_the_run_was_trained_with(nervenet_run, capsys):
+    """A run trained with env.env_kwargs and env.body_kwargs: eval applies them as training did, and says so."""
+    policy = load_policy(nervenet_run)
+    policy.config.env.env_kwargs = {"ctrl_cost": 0.1, "mass_scale": 2.0}  # the scales are eval's own: not shown
+    policy.config.env.body_kwargs = {"Hopper": {"termination": {"max_abs_pitch": 0.5}}}
+    result = evaluate(policy, "mtnerve/Walker-Hopper-v0", episodes=1, max_steps=3, env_options={"frame_skip": 2})
+    assert result.options_text() == (
+        "frame skip 2 (control step 0.004 s); fall rule max_abs_pitch=0.5; the run's env options: ctrl_cost=0.1, "
+        "termination.max_abs_pitch=0.5; --env-option: frame_skip=2"
+    )
+    assert f"\noptions:  {result.options_text()}\n" in result.summary()
+    as_json = json.loads(json.dumps(result.to_dict()))
+    assert as_json["frame_skip"] == 2 and as_json["termination"] == {"max_abs_pitch": 0.5}
+    assert as_json["run_options"] == {"ctrl_cost": 0.1, "termination": {"max_abs_pitch": 0.5}}
+    assert as_json["env_options"] == {"frame_skip": 2}
+    # Hopper's own rule has an open bound (inf): the JSON stays strict, the open end written as null.
+    text = json.dumps(evaluate(policy.path, "mtnerve/Walker-Hopper-v0", episodes=1, max_steps=3).to_dict())
+    strict = json.loads(text, parse_constant=lambda name: pytest.fail(f"--json wrote {name}"))
+    assert strict["termination"]["torso_z_range"] == [0.7, None]
+
+
 def _corrupt(run: Path, tmp_path: Path) -> str:
     """A real checkpoint cut in half, as a full disk or a copy interrupted would leave it."""
     data = load_policy(run).path

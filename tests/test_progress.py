@@ -2,7 +2,7 @@
 
 import json
 
-from mtnerve.progress import bar_names, bar_text, summary, summary_from_metrics
+from mtnerve.progress import bar_text, done_text, plural, summary, summary_from_metrics
 
 WALKERS = ["HalfHumanoid", "Hopper", "Horse", "Ostrich", "Wolf"]
 
@@ -14,11 +14,16 @@ def _row(step, ret, dist, length, names=("Hopper", "Wolf")):
     return row
 
 
-def test_progress_bar_labels_stay_distinct():
-    """Six-character labels, unless two bodies' labels would be the same: then the full names."""
-    assert list(bar_names(WALKERS).values()) == ["HalfHu", "Hopper", "Horse", "Ostric", "Wolf"]
-    mine = ["Hopper", "my_robot_a", "my_robot_b"]
-    assert list(bar_names(mine).values()) == mine
+def test_the_bar_names_every_body_by_its_whole_name():
+    """No body's name is cut short ("HalfHu", "Ostric"), and bodies that share a prefix stay apart."""
+    row = _row(512, [1.0] * 5, [0.5, 1.5, 2.5, 3.5, 4.5], [10.0] * 5, names=WALKERS)
+    assert (
+        bar_text(row, WALKERS)
+        == "metres per episode: HalfHumanoid 0.50, Hopper 1.50, Horse 2.50, Ostrich 3.50, Wolf 4.50"
+    )
+    mine = ["my_robot_a", "my_robot_b", "CpCentipede-8"]
+    row = _row(512, [1.0] * 3, [0.1, 0.2, 0.3], [10.0] * 3, names=mine)
+    assert bar_text(row, mine) == "metres per episode: my_robot_a 0.10, my_robot_b 0.20, CpCentipede-8 0.30"
 
 
 def test_the_bar_shows_labelled_metres_per_episode_for_bodies_with_a_finished_episode():
@@ -50,3 +55,9 @@ def test_the_summary_reads_a_runs_metrics_file_and_skips_a_torn_line(tmp_path):
     path.write_text("".join(json.dumps(r) + "\n" for r in rows) + '{"global_step": 3')
     assert summary_from_metrics(path, ["Hopper", "Wolf"], 10) == summary(rows, ["Hopper", "Wolf"], 10)
     assert "no episode" in summary([_row(128, [None], [None], [None], names=("Hopper",))], ["Hopper"], 10)
+
+
+def test_the_closing_line_counts_iterations_and_steps_in_words_that_agree():
+    assert done_text(2048, 1, "runs/x") == "done: 2048 env steps in 1 iteration; run dir runs/x"
+    assert done_text(4096, 2, "runs/x") == "done: 4096 env steps in 2 iterations; run dir runs/x"
+    assert [plural(n, "iteration") for n in (0, 1, 2)] == ["0 iterations", "1 iteration", "2 iterations"]

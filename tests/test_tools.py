@@ -139,6 +139,27 @@ def test_multitask_ratio_shows_a_walker_without_finished_episodes_and_leaves_it_
     assert "no finished Wolf episode in the multi-task" in err and "left out of the mean" in err
 
 
+def test_multitask_ratio_prints_each_pairs_mean_labelled_and_the_first_pairs_as_the_headline(run, tmp_path, capsys):
+    half = tmp_path / "half"  # the run's returns halved: a multi-task run at half its single-task return
+    half.mkdir()
+    rows = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
+    halved = lambda r: {k: v / 2 if k.startswith("return/") and v is not None else v for k, v in r.items()}
+    (half / "metrics.jsonl").write_text("".join(json.dumps(halved(r)) + "\n" for r in rows))
+    for walker in ("Hopper", "Wolf"):
+        (tmp_path / walker).symlink_to(run, target_is_directory=True)
+    ratio = tool("multitask_ratio")
+    single = str(tmp_path / "{walker}")
+    assert ratio.main(["--pair", "NerveNet", str(run), single, "--pair", "MLP Sharing", str(half), single]) == 0
+    assert capsys.readouterr().out.strip().splitlines()[-3:] == [
+        "mean_ratio[NerveNet]=1.00",
+        "mean_ratio[MLP Sharing]=0.50",
+        "mean_ratio=1.00",
+    ]
+    with pytest.raises(SystemExit):  # two pairs of one label would print two lines of one key
+        ratio.main(["--pair", "x", str(run), single, "--pair", "x", str(half), single])
+    assert "a label of its own" in capsys.readouterr().err
+
+
 def _cmdline(pid: int) -> str:
     try:
         return Path(f"/proc/{pid}/cmdline").read_bytes().decode(errors="replace")
@@ -187,6 +208,59 @@ def test_multitask_ratio_refuses_a_pattern_without_walker_and_a_missing_run(run,
     assert "{walker}" in capsys.readouterr().err
     with pytest.raises(SystemExit, match="no metrics.jsonl"):
         ratio.main(["--pair", "x", str(run), str(tmp_path / "missing-{walker}")])
+
+
+def _venv_with_logging_pip(path: Path) -> Path:
+    """A venv whose Python is this one (torch, and mtnerve installed from this checkout) except that
+    ``python -m pip`` only logs its arguments and exits with $FAKE_PIP_RC: the real editable install takes a
+    minute and would rewrite the venv these tests run in."""
+    (path / "bin").mkdir(parents=True)
+    python = path / "bin" / "python"
+    python.write_text(
+        "#!/usr/bin/env bash\n"
+        'if [ "${1:-}" = -m ] && [ "${2:-}" = pip ]; then\n'
+        f'    echo "${{*:3}}" >> {path}/pip.log\n'
+        '    exit "${FAKE_PIP_RC:-0}"\n'
+        "fi\n"
+        f'exec {sys.executable} "$@"\n'
+    )
+    python.chmod(0o755)
+    return path
+
+
+def test_setup_env_installs_once_and_again_only_when_what_the_install_depends_on_changed(tmp_path):
+    import importlib.util
+    import os
+    import subprocess
+
+    if Path(importlib.util.find_spec("mtnerve").origin).resolve() != REPO / "mtnerve" / "__init__.py":
+        pytest.skip("mtnerve is not installed from this checkout (a wheel test?)")
+    venv = _venv_with_logging_pip(tmp_path / "venv")
+    stamp, log = venv / ".mtnerve-install-stamp", venv / "pip.log"
+
+    def setup(pip_rc: int = 0) -> subprocess.CompletedProcess:
+        env = {**os.environ, "MTNERVE_VENV": str(venv), "FAKE_PIP_RC": str(pip_rc)}
+        cmd = ["bash", str(REPO / "tools" / "setup_env.sh")]
+        return subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=120)
+
+    first = setup()
+    assert first.returncode == 0, first.stderr
+    assert (
+        first.stderr == f"setup_env: installing mtnerve into {venv} (first time: no stamp of an earlier install) ...\n"
+    )
+    assert log.read_text() == "install -q -e .[dev,bench]\n" and stamp.is_file()
+    again = setup()
+    assert (again.returncode, again.stdout, again.stderr) == (0, "", "") and log.read_text().count("install") == 1
+
+    recorded = json.loads(stamp.read_text())
+    stamp.write_text(json.dumps({**recorded, "pyproject.toml": "0" * 64}))  # as an edit of pyproject.toml leaves it
+    changed = setup(pip_rc=1)  # and this install fails: the stamp stays stale, so the next call tries again
+    assert changed.returncode == 1 and "(pyproject.toml changed) ..." in changed.stderr
+    assert log.read_text().count("install") == 2 and json.loads(stamp.read_text())["pyproject.toml"] == "0" * 64
+    retried = setup()
+    assert retried.returncode == 0 and "(pyproject.toml changed) ..." in retried.stderr
+    assert log.read_text().count("install") == 3 and json.loads(stamp.read_text()) == recorded
+    assert setup().stderr == ""
 
 
 def test_bench_scaling_splits_the_configs_own_envs_when_every_rank_count_divides_them():

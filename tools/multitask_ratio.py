@@ -13,7 +13,8 @@ per-walker step budget and update schedule.
 Prints a Markdown table (multi, single, ratio per walker, and the mean ratio per pair; a walker whose
 single-task return is not positive, or that has no finished episode in either run, gets no ratio and
 stays out of the mean, with a notice), writes it to ``--out`` if
-given, and as the last line ``mean_ratio=<first pair's mean ratio>``.
+given, then one ``mean_ratio[<label>]=<mean ratio>`` line per pair and, as the headline last line,
+``mean_ratio=<the first pair's mean ratio>``.
 """
 
 from __future__ import annotations
@@ -59,6 +60,9 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if args.last < 1:
         parser.error("--last must be at least 1")
+    labels = [label for label, _, _ in args.pair]
+    if len(set(labels)) < len(labels):  # each pair's mean_ratio[<label>] line must name one pair
+        parser.error(f"each --pair needs a label of its own, got {labels}")
 
     lines, means = [], []
     for label, multi, pattern in args.pair:
@@ -97,7 +101,9 @@ def main(argv: list[str] | None = None) -> int:
     if args.out:
         args.out.parent.mkdir(parents=True, exist_ok=True)
         args.out.write_text(table + "\n")
-    print(f"mean_ratio={means[0]:.2f}")
+    for (label, _, _), mean in zip(args.pair, means):
+        print(f"mean_ratio[{label}]={mean:.2f}")
+    print(f"mean_ratio={means[0]:.2f}")  # the headline: the first pair's, as printed above it
     return 0
 
 
