@@ -22,7 +22,8 @@ from typing import Any
 import numpy as np
 import torch
 
-from mtnerve.config import Config, config_from_dict
+from mtnerve.assets import REGISTRY_PREFIX, portable_path
+from mtnerve.config import Config, EnvConfig, config_from_dict
 from mtnerve.envs.group import observes_contacts, task_morphologies
 from mtnerve.files import atomic_write_bytes, remove_torn_writes
 from mtnerve.models import ModelConfig, build_model
@@ -128,6 +129,14 @@ def set_rng_state(state: dict[str, Any]) -> None:
 
 
 # ---------------------------------------------------------------------- matching code and config
+def body_records(env_cfg: EnvConfig, bodies) -> list[dict]:
+    """The bodies' descriptions as a checkpoint stores them, each ``source`` in a form that reads on any
+    machine: a walker or family body by its name (``mtnerve:Hopper``, ``mtnerve:Centipede-6``), an MJCF
+    file as the config stores it (``gymnasium:ant.xml``, a relative path)."""
+    sources = [REGISTRY_PREFIX + w for w in env_cfg.walkers] + [portable_path(x) for x in env_cfg.xml_files]
+    return [b.describe() | {"source": s} for b, s in zip(bodies, sources, strict=True)]
+
+
 def _describe_bodies(bodies) -> list[dict]:
     return [{k: v for k, v in b.describe().items() if k != "source"} for b in bodies]
 
@@ -160,8 +169,11 @@ def check_compatible(ckpt: dict[str, Any], cfg: Config, bodies) -> None:
     if saved_bodies != now_bodies:
         s = [(b["name"], b["obs_dim"], b["act_dim"]) for b in saved_bodies]
         n = [(b["name"], b["obs_dim"], b["act_dim"]) for b in now_bodies]
+        keys = [f"env.{k}: checkpoint {saved.get('env', {}).get(k, [])!r} vs config {now['env'][k]!r}"
+                for k in ("walkers", "xml_files") if saved.get("env", {}).get(k, []) != now["env"][k]]  # fmt: skip
         raise CheckpointError(
             f"{where}: the checkpoint's bodies (name, obs_dim, act_dim) {s} differ from the config's {n}"
+            + (f" ({', '.join(keys)}); a run keeps its bodies: train others with --init-from" if keys else "")
         )
 
 
@@ -176,11 +188,14 @@ def load_policy_state(policy: torch.nn.Module, ckpt: dict[str, Any]) -> None:
         ) from None
 
 
-def restore_policy(ckpt: dict[str, Any] | str | Path):
-    """``(policy, obs_normalizer or None, config)`` rebuilt from a checkpoint (dict or path), in eval mode."""
+def restore_policy(ckpt: dict[str, Any] | str | Path, xml_substitutes: list[str] | None = None):
+    """``(policy, obs_normalizer or None, config)`` rebuilt from a checkpoint (dict or path), in eval mode.
+
+    The training bodies' MJCF files are found as :func:`mtnerve.config.config_from_dict` finds them,
+    near the checkpoint; ``xml_substitutes`` (``mtnerve eval --xml``) stand in for one found nowhere."""
     if not isinstance(ckpt, dict):
         ckpt = load_checkpoint(ckpt)
-    cfg = config_from_dict(ckpt["config"], warn_ignored=False)
+    cfg = config_from_dict(ckpt["config"], warn_ignored=False, near=ckpt.get("path"), xml_substitutes=xml_substitutes)
     bodies = task_morphologies(cfg.env, body_nodes=cfg.model.body_nodes)
     check_compatible(ckpt, cfg, bodies)
     policy = build_model(cfg.model, bodies)

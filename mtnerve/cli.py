@@ -10,9 +10,12 @@ mtnerve eval --checkpoint C (--env ID | --xml PATH) [--episodes N] [--seed S] [-
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
 import sys
 import time
+import warnings
+from collections.abc import Iterator
 from pathlib import Path
 
 from mtnerve.config import ConfigError
@@ -42,11 +45,46 @@ def _add_train(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=_run_train)
 
 
+@contextlib.contextmanager
+def warnings_as_lines(command: str) -> Iterator[None]:
+    """mtnerve's own warnings (a setting with no effect, ...) as one ``mtnerve <command>: warning: …`` line
+    each, instead of Python's ``file:line: UserWarning`` and the source line under it."""
+    shown = warnings.showwarning
+
+    def show(message, category, filename, lineno, file=None, line=None):
+        if issubclass(category, UserWarning) and not issubclass(category, DeprecationWarning):
+            print(f"mtnerve {command}: warning: {message}", file=sys.stderr if file is None else file)
+        else:
+            shown(message, category, filename, lineno, file, line)
+
+    warnings.showwarning = show
+    try:
+        yield
+    finally:
+        warnings.showwarning = shown
+
+
+def check_kernels() -> None:
+    """Refuse an ``MTNERVE_KERNELS`` the fast path does not know, before anything is built or written."""
+    from mtnerve.fast.build import mode
+
+    try:
+        mode()
+    except ValueError as exc:
+        raise ConfigError(str(exc)) from None
+
+
 def _run_train(args: argparse.Namespace) -> int:
+    with warnings_as_lines("train"):
+        return _train_command(args)
+
+
+def _train_command(args: argparse.Namespace) -> int:
     from mtnerve.checkpoint import CheckpointError
     from mtnerve.config import load_config
     from mtnerve.distributed import launched_world
     from mtnerve.morphology import MorphologyError
+    from mtnerve.progress import done_text
     from mtnerve.train import TrainingError, resume_config, train
 
     overrides = list(args.overrides)
@@ -55,6 +93,7 @@ def _run_train(args: argparse.Namespace) -> int:
     if args.seed is not None:
         overrides.append(f"train.seed={args.seed}")
     try:
+        check_kernels()
         if args.resume is not None:
             if args.run_dir is not None and args.run_dir != args.resume:
                 raise ConfigError("--run-dir: a resumed run stays in its own directory (given by --resume)")
@@ -71,13 +110,11 @@ def _run_train(args: argparse.Namespace) -> int:
         result = train(cfg, run_dir, resume=args.resume is not None, init_from=args.init_from)
     except (ConfigError, CheckpointError, TrainingError, MorphologyError) as exc:
         print(f"mtnerve train: error: {exc}", file=sys.stderr)
-        return 2 if isinstance(exc, ConfigError | MorphologyError) else 1
+        # 2: input that cannot be used (a config, a body, a checkpoint that does not fit); 1: a run that failed.
+        return 2 if isinstance(exc, ConfigError | MorphologyError | CheckpointError) else 1
     if os.environ.get("RANK", "0") != "0":
         return 0
-    print(
-        f"done: {result.global_step} env steps in {result.iteration} iterations; run dir {result.run_dir}",
-        file=sys.stderr,
-    )
+    print(done_text(result.global_step, result.iteration, result.run_dir), file=sys.stderr)
     return 0
 
 
@@ -90,7 +127,17 @@ def _add_eval(sub: argparse._SubParsersAction) -> None:
         description="Run episodes of a checkpoint's policy; print mean ± std return, episode length and distance.",
     )
     add_eval_arguments(p)
-    p.set_defaults(func=run_eval)
+
+    def _run_eval(args: argparse.Namespace) -> int:
+        try:
+            check_kernels()
+        except ConfigError as exc:
+            print(f"mtnerve eval: error: {exc}", file=sys.stderr)
+            return 2
+        with warnings_as_lines("eval"):
+            return run_eval(args)
+
+    p.set_defaults(func=_run_eval)
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -22,6 +22,7 @@ from typing import Any
 
 import yaml
 
+from mtnerve.assets import locate_xml, portable_path, resolve_asset, search_dirs
 from mtnerve.envs.group import task_names
 from mtnerve.envs.walker_env import WalkerEnv
 from mtnerve.fast.propagation import SUPPORTED, Variant
@@ -106,8 +107,10 @@ class EnvConfig:
 
     walkers: bundled bodies by name (the five walkers, docs/bodies.md); each is one task.
     xml_files: paths of MJCF files, each one more task on the generic env ``mtnerve/Walker-v0`` and
-        named by its file's stem; stored absolute. ``gymnasium:NAME`` is gymnasium's own MuJoCo asset
-        ``NAME`` (``gymnasium:ant.xml``), wherever gymnasium is installed.
+        named by its file's stem. ``gymnasium:NAME`` is gymnasium's own MuJoCo asset ``NAME``
+        (``gymnasium:ant.xml``), wherever gymnasium is installed. A run stores each in a portable form
+        (``gymnasium:NAME``, or relative to the directory it was started from) and finds it again
+        under the working directory, the run directory or one of its parents (mtnerve/assets.py).
     envs_per_walker: environments per body, the same for every body (equal timesteps per task).
     env_kwargs: keyword arguments passed to every environment (e.g. ``ctrl_cost``, ``mass_scale``;
         ``contact_obs: true`` adds each node's clipped contact forces to the observation, docs/bodies.md).
@@ -217,7 +220,11 @@ class Config:
     wandb: WandbConfig = field(default_factory=WandbConfig)
 
     def to_dict(self) -> dict[str, Any]:
-        return asdict(self)
+        """Plain data, as a run stores it: the MJCF files in their portable form (:func:`portable_path`),
+        so a saved config or checkpoint holds no path of this machine's."""
+        d = asdict(self)
+        d["env"]["xml_files"] = [portable_path(x) for x in self.env.xml_files]
+        return d
 
     @property
     def batch_steps(self) -> int:
@@ -294,18 +301,6 @@ def _build(cls: type, data: Any, prefix: str) -> Any:
     return cls(**kwargs)
 
 
-GYMNASIUM_PREFIX = "gymnasium:"
-
-
-def resolve_asset(path: str) -> str:
-    """``gymnasium:ant.xml`` → the path of gymnasium's MuJoCo asset ``ant.xml``; any other path as given."""
-    if not path.startswith(GYMNASIUM_PREFIX):
-        return path
-    import gymnasium.envs.mujoco
-
-    return str(Path(gymnasium.envs.mujoco.__file__).parent / "assets" / path[len(GYMNASIUM_PREFIX) :])
-
-
 def check_env_options(options: dict[str, Any], key: str) -> None:
     """Refuse an environment option ``WalkerEnv`` does not take, or a ``termination`` it cannot read,
     naming ``key.<option>``. The options go to gym.make (its max_episode_steps) and on to WalkerEnv
@@ -374,14 +369,11 @@ def _check_values(cfg: Config) -> None:
     choice(p.lr_schedule, ("linear", "kl_adaptive", "constant"), "ppo.lr_schedule")
     choice(p.task_weighting, ("task", "sample"), "ppo.task_weighting")
 
-    from mtnerve.bodies import body_name_error, parse_body_name
+    from mtnerve.bodies import body_name_error
 
     for i, w in enumerate(e.walkers):
-        if parse_body_name(w) is None:  # a walker (the message lists them), else a family body (mtnerve.bodies)
-            choice(w, WALKERS, f"env.walkers[{i}]")
-        else:
-            error = body_name_error(w)
-            need(error is None, f"env.walkers[{i}]", str(error))
+        error = body_name_error(w)  # names the walkers and the families (mtnerve.bodies)
+        need(error is None, f"env.walkers[{i}]", str(error))
     need(len(set(e.walkers)) == len(e.walkers), "env.walkers", f"names a walker twice: {e.walkers}")
     names = task_names(e)  # a walker's name or the file's stem: metrics and checkpoints' bodies are keyed by them
     for i, x in enumerate(e.xml_files):
@@ -533,23 +525,48 @@ def _bf16_propagation(m: ModelConfig) -> bool:
 
 
 def config_from_dict(
-    data: dict[str, Any] | None, overrides: list[str] | None = None, warn_ignored: bool = True
+    data: dict[str, Any] | None,
+    overrides: list[str] | None = None,
+    warn_ignored: bool = True,
+    near: str | Path | None = None,
+    xml_substitutes: list[str] | None = None,
 ) -> Config:
     """Build and validate a :class:`Config` from plain data (a parsed YAML file).
 
     ``warn_ignored`` warns about settings that have no effect in this configuration. A reader that only
     rebuilds a checkpoint's policy turns it off: the run was warned when it started, and a config saved
-    before a key existed would read as if a person had set every one of its keys."""
+    before a key existed would read as if a person had set every one of its keys.
+
+    ``near``: the run directory (or config or checkpoint file) the data came from; its MJCF files are
+    found under the working directory, then ``near`` and its parents (:func:`locate_xml`).
+    ``xml_substitutes``: MJCF files (``mtnerve eval --xml``) that stand in for a training body whose
+    file is found nowhere, matched by file name."""
     data = apply_overrides(data or {}, overrides or [])
     cfg = _build(Config, data, "")
-    cfg.env.xml_files = [resolve_asset(x) for x in cfg.env.xml_files]
+    # Absolute (not resolved: a symlink keeps its name, which names the body), so the run works from any
+    # directory; `to_dict` writes them back in their portable form.
+    cfg.env.xml_files = [_locate_xml(x, i, near, xml_substitutes or []) for i, x in enumerate(cfg.env.xml_files)]
     _check_values(cfg)
     if warn_ignored:
         _warn_ignored(cfg, data)
-    # Absolute (not resolved: a symlink keeps its name, which names the body), so a run's saved config,
-    # checkpoints and `mtnerve eval` work from any directory.
-    cfg.env.xml_files = [os.path.abspath(x) for x in cfg.env.xml_files]
     return cfg
+
+
+def _locate_xml(spec: str, i: int, near: str | Path | None, substitutes: list[str]) -> str:
+    """``env.xml_files[i]`` as an absolute path of this machine, or a :class:`ConfigError` that says
+    where it was looked for and how to hand the file over."""
+    dirs = search_dirs(Path(near).parent if near is not None and Path(near).is_file() else near)
+    found = locate_xml(spec, dirs)
+    if found is None:
+        stand_in = [x for x in substitutes if Path(x).name == Path(spec).name and Path(resolve_asset(x)).is_file()]
+        if not stand_in:
+            where = "the working directory" + (f" and {Path(near)} with its parents" if near is not None else "")
+            raise ConfigError(
+                f"env.xml_files[{i}]: no such MJCF file {spec!r} (looked under {where}); give the path of "
+                f"that body's file, or to `mtnerve eval` a file named {Path(spec).name!r} with --xml"
+            )
+        found = Path(resolve_asset(stand_in[0]))
+    return os.path.abspath(found)
 
 
 def _warn_ignored(cfg: Config, data: dict[str, Any]) -> None:
@@ -596,7 +613,7 @@ def load_config(path: str | Path, overrides: list[str] | None = None) -> Config:
     if data is not None and not isinstance(data, dict):
         raise ConfigError(f"{path}: the top level must be a mapping of sections")
     try:
-        return config_from_dict(data, overrides)
+        return config_from_dict(data, overrides, near=path)
     except ConfigError as exc:
         raise ConfigError(f"{exc} (in {path})") from None
 

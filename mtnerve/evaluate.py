@@ -404,7 +404,7 @@ def run_eval(args: argparse.Namespace) -> int:
     torch.set_num_threads(1)  # tiny networks, one observation per forward: more threads only contend
     try:
         env_options = parse_env_options(args.env_option)
-        policy = load_policy(args.checkpoint)
+        policy = load_policy(args.checkpoint, [args.xml] if args.xml is not None else None)
         result = evaluate(
             policy,
             env_id=args.env,

@@ -20,7 +20,7 @@ import torch
 from torch import Tensor
 
 from mtnerve.checkpoint import load_checkpoint, restore_policy
-from mtnerve.config import Config
+from mtnerve.config import Config, ConfigError
 from mtnerve.models.base import Body, Policy, in_module
 from mtnerve.morphology import Morphology
 
@@ -181,14 +181,17 @@ class LoadedPolicy:
         return a[0] if single else a
 
 
-def load_policy(path: str | Path) -> LoadedPolicy:
+def load_policy(path: str | Path, xml_substitutes: list[str | Path] | None = None) -> LoadedPolicy:
     """Load a checkpoint file, or the newest checkpoint of a run directory, as a :class:`LoadedPolicy`.
+
+    The training bodies' MJCF files are looked for near the checkpoint (mtnerve/assets.py); a file of
+    ``xml_substitutes`` stands in for one found nowhere that has its file name.
 
     Only plain data is unpickled (``torch.load(weights_only=True)``): a file carrying pickled code is
     refused with :class:`~mtnerve.checkpoint.CheckpointError` before anything in it runs.
     """
     ckpt = load_checkpoint(path)
-    policy, normalizer, cfg = restore_policy(ckpt)
+    policy, normalizer, cfg = restore_policy(ckpt, [str(x) for x in xml_substitutes or []])
     return LoadedPolicy(policy, normalizer, cfg, path=str(ckpt["path"]), global_step=int(ckpt.get("global_step", 0)))
 
 
@@ -255,7 +258,7 @@ def init_from_checkpoint(
 
     unknown = [k for k in keep_fresh if not any(in_module(key, k) for key in own)]
     if unknown:
-        raise ValueError(f"train.init_fresh: {', '.join(unknown)} names no parameter of this {type(policy).__name__} "
+        raise ConfigError(f"train.init_fresh: {', '.join(unknown)} names no parameter of this {type(policy).__name__} "
                          f"(its parameters start with: {', '.join(sorted({k.split('.')[0] for k in own}))})")  # fmt: skip
     saved = ckpt["policy"]
     source = _task_sources(policy.morphologies, ckpt["bodies"])

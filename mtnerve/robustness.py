@@ -237,6 +237,7 @@ def run_sweep(
     """
     from tqdm import tqdm
 
+    from mtnerve.assets import portable_path
     from mtnerve.inference import load_policy
     from mtnerve.morphology import Morphology
     from mtnerve.walkers import WALKER_SPECS, WALKERS
@@ -258,7 +259,9 @@ def run_sweep(
             raise ValueError(f"unknown walkers {unknown}; choose from {list(WALKERS)}")
         for w in ws:
             p.check(Morphology.from_xml(WALKER_SPECS[w].xml_path, name=w))
-        resolved.append((str(Path(p.path).resolve()), p.model_kind, ws))
+        # Recorded relative to the working directory (the repository, for the committed studies), so a
+        # results table names no path of this machine's and resumes from any clone.
+        resolved.append((portable_path(p.path), p.model_kind, ws))
     out.mkdir(parents=True, exist_ok=True)
 
     cells: list[Cell] = []

@@ -33,6 +33,7 @@ from tqdm import tqdm
 from mtnerve import distributed
 from mtnerve.checkpoint import (
     CheckpointError,
+    body_records,
     check_compatible,
     latest_checkpoint,
     list_checkpoints,
@@ -292,16 +293,11 @@ def restore(run: Run, ckpt: dict[str, Any]) -> None:
     run.seconds_before = float(ckpt.get("train_seconds", 0.0))
 
 
-def start_fresh(run: Run, init_from: str | Path | None, created: bool) -> None:
+def start_fresh(run: Run, init_from: str | Path | None) -> None:
     """A new run: optionally its weights (and observation statistics) from another run's checkpoint."""
     if init_from is None:
         return
-    try:
-        report = init_from_checkpoint(run.policy, init_from, run.obs_norm, keep_fresh=run.cfg.train.init_fresh)
-    except Exception:
-        if created and run.comm.main and not any(run.run_dir.iterdir()):
-            run.run_dir.rmdir()  # a refused --init-from leaves no run behind
-        raise
+    report = init_from_checkpoint(run.policy, init_from, run.obs_norm, keep_fresh=run.cfg.train.init_fresh)
     if run.rollout_policy is not run.policy:
         run.rollout_policy.load_state_dict(run.policy.state_dict())
     if run.comm.main:
@@ -371,7 +367,7 @@ def save_run(run: Run) -> Path | None:
         "iteration": run.iteration,
         "global_step": run.global_step,
         "config": run.cfg.to_dict(),
-        "bodies": [t.morphology.describe() for t in run.tasks],
+        "bodies": body_records(run.cfg.env, [t.morphology for t in run.tasks]),
         "policy": to_cpu(run.policy.state_dict()),
         "obs_normalizer": run.obs_norm.state_dict() if run.obs_norm is not None else None,
         "reward_scaler": scaler,
@@ -536,10 +532,7 @@ def _train(
 ) -> TrainResult:  # fmt: skip
     torch.set_num_threads(cfg.train.torch_threads)
     ckpt = open_run(run_dir, resume, comm)
-    created = not run_dir.exists()
     comm.barrier()  # every rank has looked at the run dir before rank 0 changes it
-    if comm.main:
-        run_dir.mkdir(parents=True, exist_ok=True)
     # On every rank: the same initial weights, and one generator state the ranks keep in step (each
     # draws every env's exploration noise and uses its own envs' rows; mtnerve/ppo/rollout.py).
     seed_everything(cfg.train.seed)
@@ -548,6 +541,10 @@ def _train(
 
     run = build_run(cfg, run_dir, comm, device, rollout_device)
     share_rollout(run)
+    if ckpt is None:
+        start_fresh(run, init_from)  # before the run dir is made: a refused --init-from leaves no run behind
+    if comm.main:
+        run_dir.mkdir(parents=True, exist_ok=True)
     metrics = MetricsLog(run_dir / "metrics.jsonl") if comm.main else None
     if ckpt is not None:
         restore(run, ckpt)
@@ -560,7 +557,6 @@ def _train(
     else:
         if metrics is not None and metrics.path.exists():
             metrics.path.unlink()
-        start_fresh(run, init_from, created)
         if metrics is not None:
             save_config(cfg, run_dir / "config.yaml")
     reset_envs(run, ckpt)
@@ -609,4 +605,4 @@ def resume_config(run_dir: str | Path, overrides: list[str] | None = None) -> Co
     if ckpt_path is None:
         raise CheckpointError(f"{run_dir}: not a run directory (no config.yaml and no checkpoint)")
     print(f"mtnerve: {path} is missing or empty; resuming with the config saved in {ckpt_path}", file=sys.stderr)
-    return config_from_dict(load_checkpoint(ckpt_path)["config"], overrides)
+    return config_from_dict(load_checkpoint(ckpt_path)["config"], overrides, near=ckpt_path)

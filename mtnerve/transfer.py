@@ -31,7 +31,8 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from mtnerve.checkpoint import CheckpointError, load_checkpoint, restore_policy, save_checkpoint
+from mtnerve.assets import portable_path
+from mtnerve.checkpoint import CheckpointError, body_records, load_checkpoint, restore_policy, save_checkpoint
 from mtnerve.morphology import Morphology
 
 METHODS: tuple[str, ...] = ("random", "mlpaa", "mlpp", "treenet", "nervenet")
@@ -153,19 +154,19 @@ def transfer_state(ckpt: dict[str, Any] | str | Path, body: str, method: str, *,
         raise CheckpointError(f"{ckpt.get('path', 'checkpoint')}: no task {source_body!r}; its bodies are {names}")
     data = copy.deepcopy(ckpt["config"])
     data["env"]["walkers"], data["env"]["xml_files"] = [body], []
-    new_cfg = config_from_dict(data, warn_ignored=False)
+    new_cfg = config_from_dict(data, warn_ignored=False, near=ckpt.get("path"))
     (dst,) = task_morphologies(new_cfg.env, body_nodes=new_cfg.model.body_nodes)
     new = transfer_mlp(policy, task, dst, method, seed)
     return {
         "iteration": 0,
         "global_step": 0,
         "config": new_cfg.to_dict(),
-        "bodies": [dst.describe()],
+        "bodies": body_records(new_cfg.env, [dst]),
         "policy": new.state_dict(),
         "obs_normalizer": ckpt.get("obs_normalizer"),
         "transfer": {
             "method": method,
-            "source": str(ckpt.get("path", "")),
+            "source": portable_path(ckpt["path"]) if ckpt.get("path") else "",
             "source_body": names[task],
             "source_step": int(ckpt.get("global_step", 0)),
             "seed": seed,

@@ -15,12 +15,12 @@ PACKAGE = Path(__file__).resolve().parents[1] / "mtnerve"
 # Lowest first. A key is a module or a package (then every module under it); the longest match names
 # a module's layer. docs/architecture.md lists the same table.
 LAYERS: list[tuple[str, tuple[str, ...]]] = [
-    ("foundation", ("mtnerve.files", "mtnerve.precision", "mtnerve.fast")),
+    ("foundation", ("mtnerve.files", "mtnerve.precision", "mtnerve.fast", "mtnerve.assets")),
     ("bodies", ("mtnerve.morphology", "mtnerve.walkers", "mtnerve.bodies")),
     ("environments and graphs", ("mtnerve.envs", "mtnerve.graph")),
     ("config", ("mtnerve.models.config", "mtnerve.config")),
     ("models", ("mtnerve.models",)),
-    ("training algorithm", ("mtnerve.distributed", "mtnerve.ppo")),
+    ("training algorithm", ("mtnerve.distributed", "mtnerve.ppo", "mtnerve.sac")),
     ("run state", ("mtnerve.checkpoint", "mtnerve.progress")),
     ("runs and loading", ("mtnerve.train", "mtnerve.inference")),
     ("evaluation", ("mtnerve.evaluate", "mtnerve.robustness", "mtnerve.transfer")),

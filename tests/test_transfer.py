@@ -208,7 +208,7 @@ def test_zero_shot_takes_no_cell_from_an_unfinished_run_and_resumes(tmp_path, ca
     tool = transfer_tool()
     (tmp_path / "c6-mlp" / "checkpoints").mkdir(parents=True)  # started, not finished
     argv = ["zero-shot", "--results", str(tmp_path), "--family", "Centipede", "--episodes", "2"]
-    cells_path = tmp_path / "zero_shot" / "cells.jsonl"
+    cells_path = tmp_path / "zero_shot" / "cells-2ep.jsonl"  # not the study's 100 episodes: beside its files
     assert tool.main([*argv, "--method", "mlp"]) == 0
     assert tool.read_cells(cells_path) == [] and "c6-mlp has not finished" in capsys.readouterr().out
     assert tool.main(argv) == 0
@@ -216,7 +216,9 @@ def test_zero_shot_takes_no_cell_from_an_unfinished_run_and_resumes(tmp_path, ca
     source, _, targets, _, _ = tool.FAMILIES["Centipede"]
     assert sorted(c["target"] for c in cells) == sorted([source, *targets])
     assert {c["method"] for c in cells} == {"random"} and all(c["episodes"] == 2 for c in cells)
-    table = (tmp_path / "zero_shot" / "table.md").read_text()
+    assert not (tmp_path / "zero_shot" / "cells.jsonl").exists() and not (tmp_path / "zero_shot" / "table.md").exists()
+    assert "is not the study's 100" in capsys.readouterr().out
+    table = (tmp_path / "zero_shot" / "table-2ep.md").read_text()
     for target in targets:
         row = next(line for line in table.splitlines() if line.startswith(f"| {source} → {target} |"))
         random_cell, *others = row.strip("|").split("|")[1:]
@@ -239,12 +241,12 @@ def test_the_adopted_variant_fills_the_papers_column_and_another_is_evaluated_on
     assert tool.main(argv) == 0
     out = capsys.readouterr().out
     assert "c6-treenet-roles has not finished" in out and "c6-nervenet-contacts" not in out
-    cells = [c for c in tool.read_cells(tmp_path / "zero_shot" / "cells.jsonl") if c["method"] != "random"]
+    cells = [c for c in tool.read_cells(tmp_path / "zero_shot" / "cells-1ep.jsonl") if c["method"] != "random"]
     source, _, targets, _, _ = tool.FAMILIES["Centipede"]
     assert {c["method"] for c in cells} == {"nervenet_roles"}
     assert sorted(c["target"] for c in cells) == sorted([source, *targets])
     assert all(c["checkpoint"].startswith(str(tmp_path / "c6-nervenet-roles")) for c in cells)
-    lines = (tmp_path / "zero_shot" / "table.md").read_text().splitlines()
+    lines = (tmp_path / "zero_shot" / "table-1ep.md").read_text().splitlines()
     headers = [line for line in lines if line.startswith("| task |")]
     assert headers == ["| task | Random | MLPAA | MLPP | TreeNet | NerveNet |"] * 2  # Centipede, Snake
     c8 = next(line for line in lines if line.startswith(f"| {source} → Centipede-8 |")).strip("|").split("|")
@@ -279,7 +281,11 @@ def test_the_finetuning_summary_finds_where_a_trailing_mean_reaches_the_from_scr
     write("s4-scratch-mlp", [50.0] * 3, done=False)
     write("s4-ft-nervenet-kla", [100.0] * 12 + [150.0] * 10)  # trailing mean 145 at its 21st row
     assert tool.trailing_means([1.0, 3.0, 5.0], window=2) == [1.0, 2.0, 4.0]
-    table = tool.curves(tmp_path, plot=False).read_text()
+    path = tool.curves(tmp_path, plot=False)
+    table = path.read_text()
+    # the study's thresholds by default, into summary.md
+    assert path.name == "summary.md"
+    assert table.splitlines()[0].endswith("| steps to 200 | steps to 380 | steps to 400 | steps to 800 |")
     row = {line.split(" | ")[1]: line.strip("| ").split(" | ") for line in table.splitlines()[2:]}
     assert row["s4-ft-nervenet"][2:7] == ["275.0", "11.00", "2048 (goal 145.0)", "0.200", "10240"]
     assert row["s4-scratch-nervenet"][2:4] == ["145.0", "5.80"]
@@ -289,10 +295,23 @@ def test_the_finetuning_summary_finds_where_a_trailing_mean_reaches_the_from_scr
     assert row["s4-ft-mlpp-kla"][2] == "not yet run"
     assert not any(name.endswith("-lowlr") for name in row)
     # thresholds add columns after the others: the trailing mean first reaches 150 at the 5th row
-    table = tool.curves(tmp_path, plot=False, thresholds=(150.0, 1000.0)).read_text()
+    study = path.read_text()
+    other = tool.curves(tmp_path, plot=False, thresholds=(150.0, 1000.0))
+    assert other.name == "summary-thresholds-150-1000.md" and path.read_text() == study  # the study's is kept
+    table = other.read_text()
     assert table.splitlines()[0].endswith("| total steps | steps to 150 | steps to 1000 |")
     row = {line.split(" | ")[1]: line.strip("| ").split(" | ") for line in table.splitlines()[2:]}
     assert row["s4-ft-nervenet"][2:] == ["275.0", "11.00", "2048 (goal 145.0)", "0.200", "10240", f"{5 * 512}",
                                          "not reached"]  # fmt: skip
     not_run = next(line for line in table.splitlines() if "| c8-ft-nervenet |" in line)
     assert not_run.count("|") == table.splitlines()[0].count("|") == 10  # every column, empty ones too
+
+
+def test_reproduce_refuses_a_results_dir_the_campaigns_do_not_train_into(tmp_path, capsys):
+    """The campaigns write results/transfer whatever --results says: rather than train there and then look
+    for the runs elsewhere, reproduce stops first and names both."""
+    tool = transfer_tool()
+    assert tool.main(["reproduce", "--results", str(tmp_path)]) == 2
+    err = capsys.readouterr().err
+    assert f"--results {tmp_path}" in err and "results/transfer" in err
+    assert list(tmp_path.iterdir()) == []

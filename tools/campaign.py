@@ -381,6 +381,10 @@ def finish_run(child: Child, rc: int) -> str:
     if rc != 0 or target is None or done < target or not has_checkpoint(child.run_dir):
         return f"stopped (exit {rc}, {done}/{target} steps; see {child.run_dir / 'train.log'})"
     last = rows[-1]
+    # A run whose pinned code predates portable paths wrote this machine's own (its MJCF files, its
+    # bodies' sources): make them portable before the run is committed.
+    subprocess.run([sys.executable, str(REPO / "tools" / "portable_results.py"), str(child.run_dir)],
+                   stdout=subprocess.DEVNULL, check=False)  # fmt: skip
     _write_json(child.run_dir / "finished.json", {
         "global_step": done,
         "iterations": last["iteration"],

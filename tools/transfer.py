@@ -23,6 +23,11 @@ from the Centipede-6 runs; Snake 4, 5, 6 from the Snake-3 runs), ``--episodes`` 
 per cell (Random: uniform actions), and each source policy on its own body; each cell is appended to
 ``<results>/zero_shot/cells.jsonl`` as it finishes, so a rerun continues where it stopped, and
 ``table.md`` is rewritten in the paper's form beside the paper's figures.
+
+Run with the study's settings (100 episodes per cell; the fine-tuning summary's return thresholds
+:data:`THRESHOLDS`), the commands give the committed files back. Other settings write beside them
+(``cells-<N>ep.jsonl`` and ``table-<N>ep.md``; ``summary-thresholds-<R...>.md``) and say so, so a quick
+trial never changes the committed study.
 """
 
 from __future__ import annotations
@@ -40,6 +45,11 @@ REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
 
 RESULTS = Path("results/transfer")
+STUDY_EPISODES = 100  # deterministic episodes per zero-shot cell, as the paper
+# The returns whose first step the fine-tuning summary gives for every run (docs/TRANSFER.md reads them):
+# the Snake-4 from-scratch NerveNet's final return (about 380), the pilot's thresholds, Centipede-8's.
+THRESHOLDS = (200.0, 380.0, 400.0, 800.0)
+CAMPAIGNS = ("configs/campaigns/transfer.yaml", "configs/campaigns/transfer_finetune.yaml")
 FAMILIES = {  # source body, its run-name prefix, the zero-shot targets, the fine-tuning body and its prefix
     "Centipede": ("Centipede-6", "c6", ["Centipede-8", "Centipede-10", "Centipede-12", "Centipede-20", "Centipede-40",
                                         "CpCentipede-8", "CpCentipede-10"], "Centipede-8", "c8"),
@@ -150,7 +160,10 @@ def zero_shot(results: Path, episodes: int, families: list[str], methods: list[s
     torch.set_num_threads(1)  # one observation per forward: more threads only contend
     out = results / "zero_shot"
     out.mkdir(parents=True, exist_ok=True)
-    cells_path = out / "cells.jsonl"
+    cells_path = out / f"cells{_episodes_tag(episodes)}.jsonl"
+    if _episodes_tag(episodes):
+        print(f"--episodes {episodes} is not the study's {STUDY_EPISODES}: its cells go to {cells_path} and its "
+              f"table beside it; the study's cells.jsonl and table.md are left as they are", flush=True)  # fmt: skip
     done = {cell_key(c) for c in read_cells(cells_path)}
     for family in families:
         source, prefix, targets, _, _ = FAMILIES[family]
@@ -211,9 +224,14 @@ def table_markdown(cells: list[dict], episodes: int) -> str:
     return "\n".join(lines) + "\n"
 
 
+def _episodes_tag(episodes: int) -> str:
+    """The suffix of the zero-shot files of ``episodes`` per cell: none for the study's own count."""
+    return "" if episodes == STUDY_EPISODES else f"-{episodes}ep"
+
+
 def write_table(out: Path, episodes: int) -> Path:
-    path = out / "table.md"
-    path.write_text(table_markdown(read_cells(out / "cells.jsonl"), episodes))
+    path = out / f"table{_episodes_tag(episodes)}.md"
+    path.write_text(table_markdown(read_cells(out / f"cells{_episodes_tag(episodes)}.jsonl"), episodes))
     print(f"wrote {path}")
     return path
 
@@ -299,7 +317,7 @@ def _curve_row(run: Path, body: str, scratch_run: Path, thresholds: tuple[float,
     return f"| {body} | {run.name} | {final:.1f} | {dist:.2f} | {reach} | {share} | {rows[-1][0]} |" + extra
 
 
-def curves(results: Path, plot: bool = True, thresholds: tuple[float, ...] = ()) -> Path:
+def curves(results: Path, plot: bool = True, thresholds: tuple[float, ...] = THRESHOLDS) -> Path:
     """Fine-tuning vs from scratch, as a Markdown table and the curves (tools/plot_runs.py) as PNGs beside it.
 
     Each run's final return and distance are the means of its last :data:`WINDOW` logged rows; a
@@ -307,7 +325,8 @@ def curves(results: Path, plot: bool = True, thresholds: tuple[float, ...] = ())
     for NerveNet, the MLP's for MLPAA and MLPP) at the first step where its own trailing mean of
     :data:`WINDOW` rows does, given also as a fraction of the from-scratch run's steps (the issue's
     target for NerveNet: under one half). Each of ``thresholds`` adds a column: the first step at which
-    the run's trailing mean reaches that return."""
+    the run's trailing mean reaches that return: the study's :data:`THRESHOLDS` write ``summary.md``,
+    others ``summary-thresholds-<R...>.md`` beside it."""
     out = results / "finetune"
     out.mkdir(parents=True, exist_ok=True)
     lines = [f"| body | run | final return (last {WINDOW} rows) | final distance (m per episode) | "
@@ -336,6 +355,10 @@ def curves(results: Path, plot: bool = True, thresholds: tuple[float, ...] = ())
                     [sys.executable, str(REPO / "tools" / "plot_runs.py"), *existing, "--out", str(png)], check=False
                 )
     path = out / "summary.md"
+    if tuple(thresholds) != THRESHOLDS:
+        path = out / f"summary-thresholds-{'-'.join(f'{g:g}' for g in thresholds) or 'none'}.md"
+        print(f"thresholds {list(thresholds)} are not the study's {list(THRESHOLDS)}: the summary goes to {path}; "
+              "the study's summary.md is left as it is")  # fmt: skip
     path.write_text("\n".join(lines) + "\n")
     print(f"wrote {path}")
     return path
@@ -343,6 +366,15 @@ def curves(results: Path, plot: bool = True, thresholds: tuple[float, ...] = ())
 
 def reproduce(results: Path, jobs: int, episodes: int) -> int:
     """Both campaigns, the MLPP/MLPAA conversion between them, the zero-shot table and the curves."""
+    import yaml
+
+    for name in CAMPAIGNS:
+        trains_into = REPO / yaml.safe_load((REPO / name).read_text())["results_dir"]
+        if trains_into.resolve() != results.resolve():
+            print(f"tools/transfer.py reproduce: error: --results {results}: the campaigns train into {trains_into} "
+                  f"({name}'s results_dir, which their fine-tuning runs' init_from names too); reproduce there, or "
+                  "run zero-shot, prepare and curves with --results on runs of your own", file=sys.stderr)  # fmt: skip
+            return 2
     campaign = [sys.executable, str(REPO / "tools" / "campaign.py"), "run"]
     for step in (["configs/campaigns/transfer.yaml"], None, ["configs/campaigns/transfer_finetune.yaml"]):
         if step is None:
@@ -505,7 +537,9 @@ def main(argv: list[str] | None = None) -> int:
         p = sub.add_parser(name, help=text)
         p.add_argument("--results", type=Path, default=RESULTS, help=f"the campaigns' results_dir (default {RESULTS})")
         if name in ("zero-shot", "reproduce"):
-            p.add_argument("--episodes", type=int, default=100, help="episodes per cell (default 100, as the paper)")
+            p.add_argument("--episodes", type=int, default=STUDY_EPISODES,
+                           help=f"episodes per cell (default {STUDY_EPISODES}, as the paper; another count writes "
+                                "cells-<N>ep.jsonl and table-<N>ep.md)")  # fmt: skip
         if name == "zero-shot":
             p.add_argument("--family", choices=list(FAMILIES), action="append", help="only this family (repeatable)")
             p.add_argument("--method", choices=[*METHODS, "mlp", *VARIANTS], action="append",
@@ -513,8 +547,10 @@ def main(argv: list[str] | None = None) -> int:
                                 "nervenet_roles, nervenet_contacts: the <prefix>-nervenet-roles / -contacts "
                                 "runs, only when named)")  # fmt: skip
         if name == "curves":
-            p.add_argument("--thresholds", type=float, nargs="+", default=[], metavar="R",
-                           help="add a column per return R: the first step whose trailing mean reaches it")  # fmt: skip
+            p.add_argument("--thresholds", type=float, nargs="+", default=list(THRESHOLDS), metavar="R",
+                           help="a column per return R: the first step whose trailing mean reaches it (default: the "
+                                f"study's {' '.join(f'{g:g}' for g in THRESHOLDS)}; others write "
+                                "summary-thresholds-<R...>.md)")  # fmt: skip
         if name == "reproduce":
             p.add_argument("--jobs", type=int, default=2, help="training runs at once (default 2)")
         if name == "prepare":
@@ -522,9 +558,12 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
 
     if args.command == "xml":
-        from mtnerve.bodies import body_spec
+        from mtnerve.bodies import UnknownBodyError, body_spec
 
-        text = body_spec(args.body).xml_path.read_text()  # a walker's file, or the generated one
+        try:
+            text = body_spec(args.body).xml_path.read_text()  # a walker's file, or the generated one
+        except UnknownBodyError as exc:
+            parser.error(str(exc))
         if args.out is None:
             sys.stdout.write(text)
         else:

@@ -134,10 +134,8 @@ def is_body_name(name: str) -> bool:
 
 def body_name_error(name: str) -> str | None:
     """Why ``name`` is not a body (a walker or a supported family size), or None if it is one."""
-    if name in WALKER_SPECS:
-        return None
     try:
-        family_spec(name)
+        body_spec(name)  # its message names the walkers and the families
     except UnknownBodyError as exc:
         return str(exc)
     return None

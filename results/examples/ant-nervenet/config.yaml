@@ -14,7 +14,7 @@ env:
   envs_per_walker: 2
   walkers: []
   xml_files:
-  - /work/main/.venv/lib/python3.11/site-packages/gymnasium/envs/mujoco/assets/ant.xml
+  - gymnasium:ant.xml
 model:
   aggregation: mean
   body_nodes: false
