@@ -155,7 +155,11 @@ def check_compatible(ckpt: dict[str, Any], cfg: Config, bodies) -> None:
         raise CheckpointError(f"{where}: the checkpoint was written for another model ({pairs})")
     # What the saved normalisers, reward scaler and env states are shaped by, besides the bodies.
     saved, now = ckpt["config"], cfg.to_dict()
-    fixed = [("env", "envs_per_walker"), ("ppo", "norm_obs"), ("ppo", "norm_reward")]
+    if saved.get("algo", "ppo") != cfg.algo:
+        raise CheckpointError(f"{where}: the checkpoint was written by algo: {saved.get('algo', 'ppo')}, "
+                              f"the config trains algo: {cfg.algo}")  # fmt: skip
+    fixed = [("env", "envs_per_walker")]
+    fixed += [("ppo", "norm_obs"), ("ppo", "norm_reward")] if cfg.algo == "ppo" else [("sac", "hidden")]
     changed = [
         (f"{a}.{b}", saved.get(a, {}).get(b), now[a][b]) for a, b in fixed if saved.get(a, {}).get(b) != now[a][b]
     ]
@@ -198,7 +202,12 @@ def restore_policy(ckpt: dict[str, Any] | str | Path, xml_substitutes: list[str]
     cfg = config_from_dict(ckpt["config"], warn_ignored=False, near=ckpt.get("path"), xml_substitutes=xml_substitutes)
     bodies = task_morphologies(cfg.env, body_nodes=cfg.model.body_nodes)
     check_compatible(ckpt, cfg, bodies)
-    policy = build_model(cfg.model, bodies)
+    if cfg.algo == "sac":
+        from mtnerve.sac.policy import SACPolicy
+
+        policy = SACPolicy(cfg, bodies)
+    else:
+        policy = build_model(cfg.model, bodies)
     load_policy_state(policy, ckpt)
     policy.eval()
     normalizer = None

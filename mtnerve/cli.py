@@ -85,7 +85,8 @@ def _train_command(args: argparse.Namespace) -> int:
     from mtnerve.distributed import launched_world
     from mtnerve.morphology import MorphologyError
     from mtnerve.progress import done_text
-    from mtnerve.train import TrainingError, resume_config, train
+    from mtnerve.rundir import TrainingError, resume_config
+    from mtnerve.train import train
 
     overrides = list(args.overrides)
     if args.total_steps is not None:

@@ -102,6 +102,48 @@ class PPOConfig:
 
 
 @dataclass
+class SACConfig:
+    """Soft Actor-Critic (``algo: sac``; the update is written out in mtnerve/sac/sac.py). Defaults are
+    Stable-Baselines3's and CleanRL's, with SB3 zoo's 10k random steps on the MuJoCo bodies.
+
+    gamma: discount factor of the soft Bellman target.
+    tau: Polyak rate of the target critics.
+    lr: Adam's learning rate, for the actor, the critics and the temperature alike.
+    batch_size: transitions of each body per gradient step.
+    buffer_size: transitions each body's replay buffer holds (the oldest are overwritten).
+    learning_starts: env steps of each body taken with uniform random actions before the first
+        gradient step (they fill the buffers; counted in ``total_steps``).
+    updates_per_step: gradient steps per env step of a body (the update-to-data ratio): with
+        ``envs_per_walker`` n, each control step of every env runs ``n · updates_per_step`` of them.
+    hidden: hidden widths of the actor and of each twin critic (ReLU MLPs, the SAC standard).
+    alpha: the entropy temperature α: its starting value when learned, else its fixed value.
+    learn_alpha: tune α towards the target entropy (SB3's ``ent_coef="auto"``).
+    target_entropy: the entropy α is tuned towards; null: ``−|A|`` of each body.
+    steps_per_iteration: control steps of every env between two metrics rows (an "iteration":
+        ``train.checkpoint_every`` counts them).
+    save_buffer: write the replay buffers beside each checkpoint (``replay/``), so that ``--resume``
+        continues exactly; without them a resume refills each buffer under the current policy.
+    """
+
+    gamma: float = 0.99
+    tau: float = 0.005
+    lr: float = 3e-4
+    batch_size: int = 256
+    buffer_size: int = 1_000_000
+    learning_starts: int = 10_000
+    updates_per_step: float = 1.0
+    hidden: list[int] = field(default_factory=lambda: [256, 256])
+    alpha: float = 1.0
+    learn_alpha: bool = True
+    target_entropy: float | None = None
+    steps_per_iteration: int = 1000
+    save_buffer: bool = True
+
+
+ALGOS = ("ppo", "sac")
+
+
+@dataclass
 class EnvConfig:
     """The bodies trained on: bundled walkers by name and/or any MJCF files (tasks in that order).
 
@@ -213,8 +255,12 @@ class WandbConfig:
 
 @dataclass
 class Config:
+    """A run: the learner (``algo``: "ppo" or "sac") with its own section, the model, bodies and housekeeping."""
+
+    algo: str = "ppo"
     model: ModelConfig = field(default_factory=ModelConfig)
     ppo: PPOConfig = field(default_factory=PPOConfig)
+    sac: SACConfig = field(default_factory=SACConfig)
     env: EnvConfig = field(default_factory=EnvConfig)
     train: TrainConfig = field(default_factory=TrainConfig)
     wandb: WandbConfig = field(default_factory=WandbConfig)
@@ -224,6 +270,10 @@ class Config:
         so a saved config or checkpoint holds no path of this machine's."""
         d = asdict(self)
         d["env"]["xml_files"] = [portable_path(x) for x in self.env.xml_files]
+        # Only the chosen learner's section: the other's settings would read as if they did something.
+        del d["sac" if self.algo == "ppo" else "ppo"]
+        if self.algo == "ppo":
+            del d["algo"]  # a PPO run's config reads as it did before there was a choice
         return d
 
     @property
@@ -323,6 +373,36 @@ def check_env_options(options: dict[str, Any], key: str) -> None:
         raise ConfigError(f"{key}.termination: expected a mapping of rule fields, got {rule!r}")
 
 
+def _check_sac(cfg: Config, need) -> None:
+    """What ``algo: sac`` needs of its section, the model and the run."""
+    s, t = cfg.sac, cfg.train
+    need(0.0 <= s.gamma <= 1.0, "sac.gamma", f"must be in [0, 1], got {s.gamma}")
+    need(0.0 < s.tau <= 1.0, "sac.tau", f"must be in (0, 1], got {s.tau}")
+    need(s.lr > 0.0, "sac.lr", f"must be positive, got {s.lr}")
+    need(s.batch_size > 0, "sac.batch_size", f"must be positive, got {s.batch_size}")
+    need(
+        s.buffer_size >= s.batch_size,
+        "sac.buffer_size",
+        f"must hold at least one batch ({s.batch_size}), got {s.buffer_size}",
+    )
+    need(s.learning_starts >= 0, "sac.learning_starts", f"must be 0 or more, got {s.learning_starts}")
+    need(s.updates_per_step > 0.0, "sac.updates_per_step", f"must be positive, got {s.updates_per_step}")
+    need(bool(s.hidden) and all(h > 0 for h in s.hidden), "sac.hidden", f"needs positive widths, got {s.hidden}")
+    need(s.alpha > 0.0, "sac.alpha", f"must be positive, got {s.alpha}")
+    need(s.steps_per_iteration > 0, "sac.steps_per_iteration", f"must be positive, got {s.steps_per_iteration}")
+    # The actor: SAC's standard MLP (sac.hidden) per body, or a graph model whose output network gives
+    # each joint its mean and its log std. The MLP baselines that share layers have no such head yet.
+    need(cfg.model.kind in ("mlp", "nervenet", "treenet"), "model.kind",
+         f"algo: sac drives 'mlp' (SAC's ReLU MLP of sac.hidden per body), 'nervenet' or 'treenet', got "
+         f"{cfg.model.kind!r}")  # fmt: skip
+    need(cfg.model.kind == "mlp" or cfg.model.log_std == "state", "model.log_std",
+         "a graph actor of algo: sac needs 'state' (its output network gives each joint its mean and its log std), "
+         f"got {cfg.model.log_std!r}")  # fmt: skip
+    need(t.precision == "float32", "train.precision", "algo: sac runs in float32")
+    need(t.device in ("auto", "cpu") and t.rollout_device == "cpu", "train.device",
+         "algo: sac runs on the CPU so far")  # fmt: skip
+
+
 def _check_values(cfg: Config) -> None:
     """Range checks; each error names its key."""
 
@@ -334,6 +414,11 @@ def _check_values(cfg: Config) -> None:
         need(value in options, key, f"must be one of {list(options)}, got {value!r}")
 
     p, e, t, m = cfg.ppo, cfg.env, cfg.train, cfg.model
+    if cfg.algo == "sac":
+        _check_sac(cfg, need)
+    else:
+        need(m.log_std != "state", "model.log_std",
+             "'state' is SAC's actor (algo: sac); PPO's log std is 'shared' or 'per_stem'")  # fmt: skip
     choice(m.kind, MODEL_KINDS, "model.kind")
     for key, allowed in MODEL_CHOICES.items():
         choice(getattr(m, key), allowed, f"model.{key}")
@@ -542,6 +627,7 @@ def config_from_dict(
     ``xml_substitutes``: MJCF files (``mtnerve eval --xml``) that stand in for a training body whose
     file is found nowhere, matched by file name."""
     data = apply_overrides(data or {}, overrides or [])
+    _check_learner_sections(data)
     cfg = _build(Config, data, "")
     # Absolute (not resolved: a symlink keeps its name, which names the body), so the run works from any
     # directory; `to_dict` writes them back in their portable form.
@@ -550,6 +636,23 @@ def config_from_dict(
     if warn_ignored:
         _warn_ignored(cfg, data)
     return cfg
+
+
+def _check_learner_sections(data: dict[str, Any]) -> None:
+    """Refuse a section of the learner the config does not train (``ppo:`` settings under ``algo: sac``,
+    ``sac:`` ones under PPO), naming the first key: it would be silently ignored."""
+    algo = data.get("algo", "ppo")
+    if algo not in ALGOS:
+        raise ConfigError(f"algo: must be one of {list(ALGOS)}, got {algo!r}")
+    for section, learner in (("ppo", "ppo"), ("sac", "sac")):
+        raw = data.get(section)
+        if learner != algo and raw:
+            key = next(iter(raw)) if isinstance(raw, dict) else ""
+            own = "ppo" if algo == "ppo" else "sac"
+            raise ConfigError(
+                f"{section}.{key}: a setting of algo: {learner}, and this config trains algo: {algo} (its "
+                f"settings are under {own}:); remove the {section}: section, or set algo: {learner}"
+            )
 
 
 def _locate_xml(spec: str, i: int, near: str | Path | None, substitutes: list[str]) -> str:
@@ -615,7 +718,17 @@ def load_config(path: str | Path, overrides: list[str] | None = None) -> Config:
     try:
         return config_from_dict(data, overrides, near=path)
     except ConfigError as exc:
-        raise ConfigError(f"{exc} (in {path})") from None
+        raise ConfigError(f"{exc} (in {_blamed(str(exc), overrides or [], path)})") from None
+
+
+def _blamed(message: str, overrides: list[str], path: Path) -> str:
+    """Where the setting an error names came from: the last command-line override of that key (or of a
+    key above or below it), else the config file."""
+    key = message.split(":", 1)[0].split("[", 1)[0]
+    named = [
+        o for o in overrides if (k := o.split("=", 1)[0]) == key or key.startswith(k + ".") or k.startswith(key + ".")
+    ]
+    return f"the override {named[-1]!r}" if named else str(path)
 
 
 def save_config(cfg: Config, path: str | Path) -> None:
@@ -630,6 +743,7 @@ __all__ = [
     "ConfigError",
     "EnvConfig",
     "PPOConfig",
+    "SACConfig",
     "TrainConfig",
     "WandbConfig",
     "apply_overrides",

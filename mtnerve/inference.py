@@ -175,6 +175,11 @@ class LoadedPolicy:
             if not deterministic:
                 noise = torch.randn(action.shape, generator=generator, dtype=action.dtype)
                 action = action + noise * out.log_std[0].exp()
+            if getattr(self.policy, "squashed", False):  # a SAC actor: tanh, then the control range
+                from mtnerve.sac.policy import squash_to_range
+
+                span = [torch.as_tensor(v, dtype=action.dtype) for v in (morphology.action_low, morphology.action_high)]
+                action = squash_to_range(action, *span)
         low = morphology.action_low if low is None else low
         high = morphology.action_high if high is None else high
         a = np.clip(action.numpy(), low, high).astype(np.float32)

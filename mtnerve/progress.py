@@ -11,8 +11,13 @@ from __future__ import annotations
 
 import json
 import math
+import sys
+import time
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import IO, Any
+
+from tqdm import tqdm
 
 
 def bar_text(row: dict[str, Any], names: list[str]) -> str:
@@ -21,6 +26,56 @@ def bar_text(row: dict[str, Any], names: list[str]) -> str:
     (tqdm shows the speed; a line wider than the terminal is cut at its end, not wrapped)."""
     metres = [f"{n} {row[f'distance/{n}']:.2f}" for n in names if _number(row.get(f"distance/{n}"))]
     return "metres per episode: " + ", ".join(metres) if metres else "metres per episode: no episode finished yet"
+
+
+class LineProgress:
+    """The progress of a run whose output is not a terminal (``nohup``, a campaign's log): one compact line
+    every ``every`` seconds, and one at the end, instead of a bar redrawn in place::
+
+        step 12288/150000 (8%), 412 steps/s, 5m 34s left | metres per episode: Hopper 0.03, Wolf 0.41
+
+    It takes the calls a tqdm bar takes (``update``, ``set_postfix_str``, ``close``)."""
+
+    def __init__(self, total: int, initial: int = 0, every: float = 10.0, file: IO[str] | None = None,
+                 clock: Callable[[], float] = time.monotonic) -> None:  # fmt: skip
+        self.total, self.n, self.every = total, initial, every
+        self.file = file if file is not None else sys.stderr
+        self.clock = clock
+        self.start_n, self.start = initial, clock()
+        self.last_print = self.start
+        self.printed_n = initial
+        self.postfix = ""
+
+    def update(self, steps: int) -> None:
+        self.n += steps
+
+    def set_postfix_str(self, text: str) -> None:
+        self.postfix = text
+        if self.clock() - self.last_print >= self.every:
+            self._print()
+
+    def _print(self) -> None:
+        now = self.clock()
+        rate = (self.n - self.start_n) / max(now - self.start, 1e-9)
+        left = (self.total - self.n) / rate if rate > 0 else math.inf
+        eta = f"{int(left // 60)}m {int(left % 60):02d}s left" if math.isfinite(left) else "time left unknown"
+        share = 100.0 * self.n / self.total if self.total else 100.0
+        line = f"step {self.n}/{self.total} ({share:.0f}%), {rate:.0f} steps/s, {eta}"
+        print(line + (f" | {self.postfix}" if self.postfix else ""), file=self.file, flush=True)
+        self.last_print, self.printed_n = now, self.n
+
+    def close(self) -> None:
+        if self.n != self.printed_n:  # the end, unless the last line already showed it
+            self._print()
+
+
+def progress(total: int, initial: int, enabled: bool, file: IO[str] | None = None):
+    """The run's progress display: tqdm's bar on a terminal, :class:`LineProgress` otherwise, nothing if
+    not ``enabled`` (a disabled tqdm bar, which takes the same calls)."""
+    file = file if file is not None else sys.stderr
+    if enabled and not (hasattr(file, "isatty") and file.isatty()):
+        return LineProgress(total, initial, file=file)
+    return tqdm(total=total, initial=initial, unit="step", disable=not enabled, dynamic_ncols=True, file=file)
 
 
 def plural(count: int, noun: str) -> str:

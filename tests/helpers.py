@@ -72,7 +72,8 @@ def write_hostile_checkpoint(path: Path, marker: Path, key: str = "policy") -> N
 def whole_and_resumed(cfg: Config, tmp_path: Path):
     """``cfg`` trained in one go (``tmp_path/whole``) and stopped after 2 iterations then resumed
     (``tmp_path/part``); returns both TrainResults, and checks their weights are bit for bit equal."""
-    from mtnerve.train import resume_config, train
+    from mtnerve.rundir import resume_config
+    from mtnerve.train import train
 
     whole = train(cfg, tmp_path / "whole")
     part = tmp_path / "part"

@@ -33,6 +33,9 @@ def test_the_config_reference_has_a_row_for_every_key():
     text = (REPO / "docs" / "config-reference.md").read_text()
     cfg = Config()
     for section in dataclasses.fields(Config):
+        if not dataclasses.is_dataclass(getattr(cfg, section.name)):  # the top-level `algo`
+            assert f"`{section.name}: " in text
+            continue
         for f in dataclasses.fields(getattr(cfg, section.name)):
             assert f"| `{section.name}.{f.name}` |" in text
 

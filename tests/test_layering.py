@@ -22,7 +22,7 @@ LAYERS: list[tuple[str, tuple[str, ...]]] = [
     ("models", ("mtnerve.models",)),
     ("training algorithm", ("mtnerve.distributed", "mtnerve.ppo", "mtnerve.sac")),
     ("run state", ("mtnerve.checkpoint", "mtnerve.progress")),
-    ("runs and loading", ("mtnerve.train", "mtnerve.inference")),
+    ("runs and loading", ("mtnerve.rundir", "mtnerve.train", "mtnerve.train_sac", "mtnerve.inference")),
     ("evaluation", ("mtnerve.evaluate", "mtnerve.robustness", "mtnerve.transfer")),
     ("entry points", ("mtnerve.cli", "mtnerve.__main__", "mtnerve")),
 ]

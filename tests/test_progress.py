@@ -61,3 +61,26 @@ def test_the_closing_line_counts_iterations_and_steps_in_words_that_agree():
     assert done_text(2048, 1, "runs/x") == "done: 2048 env steps in 1 iteration; run dir runs/x"
     assert done_text(4096, 2, "runs/x") == "done: 4096 env steps in 2 iterations; run dir runs/x"
     assert [plural(n, "iteration") for n in (0, 1, 2)] == ["0 iterations", "1 iteration", "2 iterations"]
+
+
+def test_off_a_terminal_the_progress_is_a_compact_line_every_few_seconds_not_a_redrawn_bar():
+    import io
+
+    from mtnerve.progress import LineProgress, progress
+
+    out = io.StringIO()  # not a terminal, as a nohup or campaign log
+    assert isinstance(progress(1000, 0, True, file=out), LineProgress)
+    now = [0.0]
+    line = LineProgress(1000, 200, every=10.0, file=out, clock=lambda: now[0])
+    for k in range(8):  # 100 steps a second: one line per 10 s, and one at the end
+        now[0] += 1.0
+        line.update(100)
+        line.set_postfix_str(f"metres per episode: Hopper {k / 10:.2f}")
+    assert out.getvalue() == ""
+    now[0] += 2.0
+    line.update(0)
+    line.set_postfix_str("metres per episode: Hopper 0.90")
+    line.close()
+    lines = out.getvalue().splitlines()
+    assert lines == ["step 1000/1000 (100%), 80 steps/s, 0m 00s left | metres per episode: Hopper 0.90"]
+    assert all(len(x) < 120 and "\r" not in x for x in lines)

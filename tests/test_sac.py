@@ -281,7 +281,7 @@ def random_batch(obs_dim, act_dim, n=32, seed=0):
 
 def test_one_update_changes_every_part_and_moves_the_targets_by_tau_of_the_gap():
     torch.manual_seed(0)
-    sac = SAC(4, 2, SACHyper(hidden=(16, 16), tau=0.05), generator=torch.Generator().manual_seed(1))
+    sac = SAC([(4, 2)], SACHyper(hidden=(16, 16), tau=0.05), generator=torch.Generator().manual_seed(1))
     with torch.no_grad():  # a target apart from the critic, so the gap is not zero
         for p in sac.target_params:
             p.add_(torch.randn_like(p))
@@ -289,7 +289,7 @@ def test_one_update_changes_every_part_and_moves_the_targets_by_tau_of_the_gap()
     critic0 = [p.detach().clone() for p in sac.critic_params]
     target0 = [p.detach().clone() for p in sac.target_params]
     log_alpha0 = sac.log_alpha.item()
-    metrics = sac.update(random_batch(4, 2))
+    (metrics,) = sac.update([random_batch(4, 2)])
     assert set(metrics) >= {"q1_mean", "critic_loss", "actor_loss", "alpha", "entropy"}
     assert all(math.isfinite(v) for v in metrics.values())
     assert metrics["alpha"] == pytest.approx(1.0)  # the α the losses used: SB3's initial value
@@ -304,39 +304,62 @@ def test_one_update_changes_every_part_and_moves_the_targets_by_tau_of_the_gap()
 
 
 def test_with_a_fixed_alpha_the_temperature_never_changes():
-    sac = SAC(3, 2, SACHyper(hidden=(8,), alpha=0.2, learn_alpha=False))
+    sac = SAC([(3, 2)], SACHyper(hidden=(8,), alpha=0.2, learn_alpha=False))
     assert sac.alpha_optimizer is None
     for seed in range(3):
-        metrics = sac.update(random_batch(3, 2, seed=seed))
-    assert sac.alpha == pytest.approx(0.2) and metrics["alpha"] == pytest.approx(0.2)
+        (metrics,) = sac.update([random_batch(3, 2, seed=seed)])
+    assert sac.alpha == pytest.approx([0.2]) and metrics["alpha"] == pytest.approx(0.2)
 
 
 def test_a_learner_restored_from_its_state_dict_takes_the_same_next_update():
     hyper = SACHyper(hidden=(8, 8))
-    a = SAC(3, 2, hyper, generator=torch.Generator().manual_seed(0))
-    a.update(random_batch(3, 2, seed=0))
+    a = SAC([(3, 2)], hyper, generator=torch.Generator().manual_seed(0))
+    a.update([random_batch(3, 2, seed=0)])
     state = a.state_dict()
     torch.manual_seed(123)  # different initial weights
-    b = SAC(3, 2, hyper, generator=torch.Generator().manual_seed(99))
+    b = SAC([(3, 2)], hyper, generator=torch.Generator().manual_seed(99))
     b.load_state_dict(state)
-    ma, mb = a.update(random_batch(3, 2, seed=1)), b.update(random_batch(3, 2, seed=1))
+    ma, mb = a.update([random_batch(3, 2, seed=1)]), b.update([random_batch(3, 2, seed=1)])
     assert ma == mb
-    for pa, pb in zip(a.state_dict()["target_critic"].values(), b.state_dict()["target_critic"].values()):
+    for pa, pb in zip(a.state_dict()["target_critics"].values(), b.state_dict()["target_critics"].values()):
         assert torch.equal(pa, pb)
     with pytest.raises(ValueError, match="learned"):
-        SAC(3, 2, SACHyper(hidden=(8, 8), learn_alpha=False)).load_state_dict(state)
+        SAC([(3, 2)], SACHyper(hidden=(8, 8), learn_alpha=False)).load_state_dict(state)
 
 
 def test_the_actions_lie_in_the_open_interval_and_the_deterministic_one_is_tanh_of_the_mean():
-    sac = SAC(3, 2, SACHyper(hidden=(8,)))
+    sac = SAC([(3, 2)], SACHyper(hidden=(8,)))
     obs = torch.randn(5, 3)
-    sampled = sac.act(obs)
+    (sampled,) = sac.act([obs])
     assert sampled.shape == (5, 2) and (sampled.abs() < 1).all()
-    assert torch.equal(sac.act(obs, deterministic=True), torch.tanh(sac.actor(obs)[0]).detach())
+    (mean,) = sac.actor([obs], [0]).mean
+    assert torch.equal(sac.act([obs], deterministic=True)[0], torch.tanh(mean).detach())
 
 
 def test_the_hyperparameters_refuse_values_outside_their_range():
     for bad in ({"tau": 0.0}, {"gamma": 1.5}, {"alpha": 0.0}, {"batch_size": 0}, {"lr": -1.0}):
         with pytest.raises(ValueError, match=next(iter(bad))):
             SACHyper(**bad)
-    assert SAC(3, 4).target_entropy == -4.0
+    assert SAC([(3, 4), (5, 2)]).target_entropy.tolist() == [-4.0, -2.0]
+
+
+def test_a_two_body_update_steps_each_bodys_actor_critics_and_temperature_from_its_own_minibatch():
+    """One minibatch per body: each body's critics, actor and α move, and a body whose minibatch holds
+    only terminal steps gets a target with no bootstrap (its critic target is its reward alone)."""
+    torch.manual_seed(0)
+    sac = SAC([(3, 2), (4, 1)], SACHyper(hidden=(8,)), generator=torch.Generator().manual_seed(5))
+    before = [[p.detach().clone() for p in m.parameters()] for m in (*sac.actor.actors, *sac.critics)]
+    alpha0 = sac.log_alpha.detach().clone()
+    terminal = {**random_batch(4, 1, seed=2), "terminated": torch.ones(32)}
+    with torch.no_grad():
+        q0 = sac.critics[1](terminal["obs"], terminal["action"])
+    r = terminal["reward"]
+    expected = 0.5 * (q0[0] - r).pow(2).mean() + 0.5 * (q0[1] - r).pow(2).mean()
+    out = sac.update([random_batch(3, 2, seed=1), terminal])
+    assert len(out) == 2 and all(math.isfinite(v) for o in out for v in o.values())
+    after = [list(m.parameters()) for m in (*sac.actor.actors, *sac.critics)]
+    for b, a in zip(before, after, strict=True):
+        assert any(not torch.equal(x, y) for x, y in zip(b, a))
+    assert (sac.log_alpha.detach() != alpha0).all()
+    # the terminal body's loss is ½ mean (Q₁ − r)² + ½ mean (Q₂ − r)², whatever its next states
+    assert out[1]["critic_loss"] == pytest.approx(float(expected), rel=1e-6)

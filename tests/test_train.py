@@ -18,7 +18,8 @@ from mtnerve.checkpoint import CheckpointError, latest_checkpoint, list_checkpoi
 from mtnerve.config import load_config, save_config
 from mtnerve.ppo.ppo import NonFiniteError, PPOUpdater
 from mtnerve.precision import bf16_units
-from mtnerve.train import TrainingError, resume_config, train
+from mtnerve.rundir import TrainingError, resume_config
+from mtnerve.train import train
 
 REPO = Path(__file__).resolve().parent.parent
 BATCH = 128  # env steps per iteration of tiny_config

@@ -34,11 +34,13 @@ HEADER = """# Configuration reference
 mtnerve/models/config.py. Do not edit by hand: tests/test_docs.py fails when this file and the
 generator's output differ. -->
 
-A config file (`configs/*.yaml`) has up to five sections, each a mapping of the keys below; a key left
-out takes its default. Dotted overrides set the same keys from the command line
-(`mtnerve train --config configs/default.yaml ppo.lr=1e-4 env.walkers=[Wolf]`). An unknown key, a
-wrong type or a value out of range is refused before any work starts, with the key named; an option
-that the chosen settings do not read is accepted with a warning that it changes nothing.
+A config file (`configs/*.yaml`) names its learner, `algo: ppo` (the default) or `algo: sac`, and has
+up to five sections, each a mapping of the keys below: `model`, the learner's own (`ppo` or `sac`; the
+other learner's section is refused), `env`, `train` and `wandb`. A key left out takes its default.
+Dotted overrides set the same keys from the command line (`mtnerve train --config configs/default.yaml
+ppo.lr=1e-4 env.walkers=[Wolf]`). An unknown key, a wrong type or a value out of range is refused
+before any work starts, with the key named (and the override, where one set it); an option that the
+chosen settings do not read is accepted with a warning that it changes nothing.
 """
 
 
@@ -106,6 +108,8 @@ def render() -> str:
     hints_of_config = typing.get_type_hints(Config)
     for section in dataclasses.fields(Config):
         cls = hints_of_config[section.name]
+        if not dataclasses.is_dataclass(cls):  # `algo`, the one top-level key: the header says it
+            continue
         summary, meanings = describe(cls)
         hints = typing.get_type_hints(cls)
         out.append(f"## `{section.name}` ({cls.__name__}, {inspect.getmodule(cls).__name__})\n")

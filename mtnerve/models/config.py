@@ -11,7 +11,7 @@ MODEL_CHOICES = {
     "aggregation": ("mean", "sum", "max"),
     "update": ("gru", "mlp"),
     "output": ("shared", "per_stem"),
-    "log_std": ("shared", "per_stem"),
+    "log_std": ("shared", "per_stem", "state"),
     "value": ("mlp", "gnn", "shared"),
     "value_readout": ("root", "pool"),
 }
@@ -42,8 +42,9 @@ class ModelConfig:
     output: "shared" (one output MLP for every joint) or "per_stem" (one per joint name stem seen in the
         training bodies; a body with another stem is refused with a clear error).
     output_layers: hidden sizes of the output MLP.
-    log_std: "shared" (one scalar for all joints) or "per_stem" (one per joint stem); state-independent.
-    init_log_std: initial value of the log std.
+    log_std: "shared" (one scalar for all joints) or "per_stem" (one per joint stem), state-independent
+        (PPO's); or "state" (SAC's actor): the output network gives each joint its mean and its log std.
+    init_log_std: initial value of the log std (of "shared" and "per_stem").
     value: "mlp" (an MLP per task on the flat observation, NerveNet-MLP; no value for an unseen body),
         "gnn" (a separate GNN read out at the root, NerveNet-2) or "shared" (the policy GNN read out at
         the root, NerveNet-1). The MLP baselines always use their own value networks.
@@ -95,4 +96,6 @@ def ignored_options(cfg: ModelConfig) -> list[str]:
             unused.add("value_readout")
         if cfg.message == "attention":  # one attention layer per edge type: no message MLP, its own weighting
             unused |= {"aggregation", "message_layers"}
+        if cfg.log_std == "state":  # the output network gives the log std; there is no parameter to start
+            unused.add("init_log_std")
     return sorted(changed & unused)

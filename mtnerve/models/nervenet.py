@@ -396,14 +396,17 @@ class NerveNet(Policy):
         readout_types = tuple(node_types) if cfg.value_readout == "pool" else ("root",)
         policy_outputs = ("joint",) + (readout_types if cfg.value == "shared" else ())
         self.policy_net = GraphNetwork(cfg, node_types, edge_types, steps, policy_outputs, roles, features)
+        # Per joint: its action mean, and under log_std="state" its log std as a second output.
+        outs = 2 if cfg.log_std == "state" else 1
         if cfg.output == "shared":
-            self.action_head = mlp(cfg.hidden, cfg.output_layers, 1, out_gain=POLICY_GAIN)
+            self.action_head = mlp(cfg.hidden, cfg.output_layers, outs, out_gain=POLICY_GAIN)
         else:
             self.action_head = nn.ModuleDict(
-                {s: mlp(cfg.hidden, cfg.output_layers, 1, out_gain=POLICY_GAIN) for s in self.stems}
+                {s: mlp(cfg.hidden, cfg.output_layers, outs, out_gain=POLICY_GAIN) for s in self.stems}
             )
-        n_log_std = 1 if cfg.log_std == "shared" else len(self.stems)
-        self.log_std = nn.Parameter(torch.full((n_log_std,), float(cfg.init_log_std)))
+        if cfg.log_std != "state":
+            n_log_std = 1 if cfg.log_std == "shared" else len(self.stems)
+            self.log_std = nn.Parameter(torch.full((n_log_std,), float(cfg.init_log_std)))
 
         if cfg.value == "mlp":
             self.value_mlps = nn.ModuleList(
@@ -474,9 +477,12 @@ class NerveNet(Policy):
         return [self.log_std[r] for r in rows]
 
     def _actions(self, gb: GraphBatch, h_joint: Tensor) -> Tensor:
-        """Joint states ``(N_joint, d)`` → action means ``(N_joint,)``."""
+        """Joint states ``(N_joint, d)`` → action means ``(N_joint,)`` (``(N_joint, 2)``: means and log stds,
+        under log_std="state")."""
+        squeeze = self.cfg.log_std != "state"
         if self.cfg.output == "shared":
-            return self.action_head(h_joint).squeeze(-1)
+            out = self.action_head(h_joint)
+            return out.squeeze(-1) if squeeze else out
         plan = gb.derived.get("stem_rows")
         if plan is None:
             ids = np.concatenate([np.tile(self._stem_ids(g.morphology), k) for g, k in zip(gb.bodies, gb.counts)])
@@ -485,8 +491,9 @@ class NerveNet(Policy):
             rows = {int(s): gb.tensor(np.flatnonzero(ids == s)) for s in present}
             plan = gb.derived["stem_rows"] = (rows, gb.tensor(np.argsort(order)))
         rows, inverse = plan
-        parts = [self.action_head[self.stems[s]](h_joint.index_select(0, r)).squeeze(-1) for s, r in rows.items()]
-        return torch.cat(parts)[inverse]
+        parts = [self.action_head[self.stems[s]](h_joint.index_select(0, r)) for s, r in rows.items()]
+        out = torch.cat(parts)[inverse]
+        return out.squeeze(-1) if squeeze else out
 
     # ------------------------------------------------------------------ forward
     def forward(self, obs: Sequence[Tensor], bodies: Sequence[Body], with_value: bool = True) -> PolicyOutput:
@@ -526,8 +533,11 @@ class NerveNet(Policy):
 
     def _forward_graph(self, gb, x, obs, resolved, with_value: bool) -> PolicyOutput:
         h = self.policy_net(gb, x, self._joint_roles(gb))
-        mean = gb.split_actions(self._actions(gb, h["joint"]).float())
-        log_std = self._body_log_stds(gb)
+        actions = self._actions(gb, h["joint"]).float()
+        if self.cfg.log_std == "state":  # per sample: (k_i, A_i) log stds beside the means
+            mean, log_std = gb.split_actions(actions[:, 0]), gb.split_actions(actions[:, 1])
+        else:
+            mean, log_std = gb.split_actions(actions), self._body_log_stds(gb)
         value = self._values(gb, x, h, obs, resolved) if with_value else None
         return PolicyOutput(mean=mean, log_std=log_std, value=value)
 

@@ -1,10 +1,11 @@
-"""Soft Actor-Critic for one body: the replay buffer, the squashed-Gaussian actor, the twin critics,
+"""Soft Actor-Critic over one body or several: the replay buffer, the squashed-Gaussian actor, the twin critics,
 and the update whose math :mod:`mtnerve.sac.sac` writes out line by line."""
 
 from mtnerve.sac.buffer import ReplayBuffer
 from mtnerve.sac.sac import (
     SAC,
     MLPActor,
+    MLPActors,
     SACHyper,
     TwinQ,
     actor_loss,
@@ -19,6 +20,7 @@ from mtnerve.sac.sac import (
 __all__ = [
     "SAC",
     "MLPActor",
+    "MLPActors",
     "ReplayBuffer",
     "SACHyper",
     "TwinQ",

@@ -1,4 +1,4 @@
-"""Soft Actor-Critic for one body (Haarnoja et al. 2018, with the learned temperature of their
+"""Soft Actor-Critic over one body or several (Haarnoja et al. 2018, with the learned temperature of their
 "Algorithms and Applications" paper; Stable-Baselines3 and CleanRL are the reference implementations).
 
 Per minibatch ``(s, a, r, s′, d)`` of the replay buffer, ``d`` = terminated (a time-limit truncation is
@@ -15,6 +15,11 @@ not terminal, so its value bootstraps)::
 The actor is a Gaussian squashed by tanh: ``a = tanh(u)``, ``u = μ + σ ε``, ``ε ~ N(0, I)``, so
 ``log π(a|s) = log N(u; μ, σ) − Σ log(1 − tanh(u)²)`` with ``log(1 − tanh(u)²) = 2 (log 2 − u − softplus(−2u))``.
 Actions are in (−1, 1); scaling them to a body's actuator range is the caller's.
+
+Over several bodies (one agent for all of them, as the multi-task PPO): one actor module drives every
+body (per-body MLPs, or one graph policy shared by all), each body has its own twin critics, targets,
+temperature and target entropy ``−|A|``, and each update takes one minibatch of every body: the critic
+and actor losses are the means of the bodies' losses, the temperatures' the sum (each its own α).
 """
 
 from __future__ import annotations
@@ -27,6 +32,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor, nn
 
+from mtnerve.models.base import PolicyOutput
 from mtnerve.sac.buffer import FIELDS
 
 LOG_STD_MIN = -5.0  # CleanRL's bounds: σ from about 0.007 to 7.4
@@ -198,117 +204,146 @@ def make_adam(params: Iterable[Tensor], lr: float) -> torch.optim.Adam:
         return torch.optim.Adam(params, lr=lr, foreach=True)
 
 
-class SAC:
-    """One body's actor, twin critics and their Polyak targets, temperature, and optimisers.
+class MLPActors(nn.Module):
+    """One :class:`MLPActor` per body behind the actor interface :class:`SAC` calls:
+    ``(obs list, body indices, with_value) → PolicyOutput`` of means and log stds ``(k_i, A_i)``."""
 
-    ``generator``: draws the policy's noise (torch's global generator if ``None``); its state is part of
-    :meth:`state_dict`, so a resumed run draws what the uninterrupted one would."""
+    def __init__(self, dims: Sequence[tuple[int, int]], hidden: Sequence[int] = (256, 256)) -> None:
+        super().__init__()
+        self.actors = nn.ModuleList([MLPActor(o, a, hidden) for o, a in dims])
+
+    def forward(self, obs: Sequence[Tensor], bodies: Sequence[int], with_value: bool = False) -> PolicyOutput:
+        outs = [self.actors[b](o) for o, b in zip(obs, bodies, strict=True)]
+        return PolicyOutput(mean=[m for m, _ in outs], log_std=[s for _, s in outs], value=None)
+
+
+class SAC:
+    """The actor, each body's twin critics and their Polyak targets, the temperatures, and the optimisers.
+
+    dims: ``(obs_dim, act_dim)`` of each body, in task order. actor: a module ``(obs list, bodies) →
+    PolicyOutput`` whose means and log stds (already bounded) are ``(k_i, A_i)`` (a run's
+    :class:`~mtnerve.sac.policy.SACPolicy`, so evaluation reads the weights trained here); by default
+    :class:`MLPActors`. ``generator``: draws the policy's noise (torch's global generator if ``None``);
+    its state is part of :meth:`state_dict`, so a resumed run draws what the uninterrupted one would."""
 
     def __init__(
         self,
-        obs_dim: int,
-        act_dim: int,
+        dims: Sequence[tuple[int, int]],
         hyper: SACHyper | None = None,
         device: torch.device | str = "cpu",
         generator: torch.Generator | None = None,
+        actor: nn.Module | None = None,
     ) -> None:
         self.hyper = hyper = hyper if hyper is not None else SACHyper()
-        self.obs_dim, self.act_dim = obs_dim, act_dim
+        self.dims = [(int(o), int(a)) for o, a in dims]
+        self.bodies = list(range(len(self.dims)))
         self.device = torch.device(device)
         self.generator = generator
-        self.actor = MLPActor(obs_dim, act_dim, hyper.hidden).to(self.device)
-        self.critic = TwinQ(obs_dim, act_dim, hyper.hidden).to(self.device)
-        self.target_critic = TwinQ(obs_dim, act_dim, hyper.hidden).to(self.device).requires_grad_(False)
-        self.target_critic.load_state_dict(self.critic.state_dict())
+        self.actor = (actor if actor is not None else MLPActors(self.dims, hyper.hidden)).to(self.device)
+        self.critics = nn.ModuleList([TwinQ(o, a, hyper.hidden) for o, a in self.dims]).to(self.device)
+        self.target_critics = copy.deepcopy(self.critics).requires_grad_(False)
         # Listed once for the Polyak step, which runs every update.
-        self.critic_params = list(self.critic.parameters())
-        self.target_params = list(self.target_critic.parameters())
-        self.target_entropy = float(hyper.target_entropy if hyper.target_entropy is not None else -act_dim)
-        self.log_alpha = torch.tensor(math.log(hyper.alpha), device=self.device, requires_grad=hyper.learn_alpha)
-        self.actor_optimizer = make_adam(self.actor.parameters(), hyper.lr)
+        self.critic_params = list(self.critics.parameters())
+        self.target_params = list(self.target_critics.parameters())
+        entropy = [hyper.target_entropy if hyper.target_entropy is not None else -float(a) for _, a in self.dims]
+        self.target_entropy = torch.tensor(entropy, device=self.device)
+        self.log_alpha = torch.full((len(self.dims),), math.log(hyper.alpha), device=self.device,
+                                    requires_grad=hyper.learn_alpha)  # fmt: skip
+        self.actor_optimizer = make_adam([p for p in self.actor.parameters() if p.requires_grad], hyper.lr)
         self.critic_optimizer = make_adam(self.critic_params, hyper.lr)
         self.alpha_optimizer = make_adam([self.log_alpha], hyper.lr) if hyper.learn_alpha else None
 
     @property
-    def alpha(self) -> float:
-        return float(self.log_alpha.exp())
+    def alpha(self) -> list[float]:
+        """Each body's temperature."""
+        return self.log_alpha.detach().exp().tolist()
 
     def _noise(self, like: Tensor) -> Tensor:
         """Standard normal noise shaped like ``like``, from :attr:`generator`."""
         return torch.randn(like.shape, generator=self.generator, device=like.device, dtype=like.dtype)
 
+    def _sample(self, obs: Sequence[Tensor]) -> tuple[list[Tensor], list[Tensor]]:
+        """One actor pass over every body's ``obs[i] (k_i, O_i)`` → per body a reparameterised action
+        ``(k_i, A_i)`` in (−1, 1) and its log probability ``(k_i,)`` (noise drawn body by body)."""
+        out = self.actor(list(obs), self.bodies, with_value=False)
+        pairs = [squashed_gaussian_sample(m, s, self._noise(m)) for m, s in zip(out.mean, out.log_std)]
+        return [a for a, _ in pairs], [lp for _, lp in pairs]
+
     @torch.no_grad()
-    def act(self, obs: Tensor, deterministic: bool = False) -> Tensor:
-        """Actions in (−1, 1) for obs ``(k, O)`` → ``(k, A)``: a sample, or ``tanh(mean)`` when deterministic."""
-        mean, log_std = self.actor(obs)
+    def act(self, obs: Sequence[Tensor], deterministic: bool = False) -> list[Tensor]:
+        """Actions in (−1, 1) for every body's obs ``(k_i, O_i)`` → ``(k_i, A_i)``: samples, or ``tanh(mean)``."""
         if deterministic:
-            return torch.tanh(mean)
-        return squashed_gaussian_sample(mean, log_std, self._noise(mean))[0]
+            return [torch.tanh(m) for m in self.actor(list(obs), self.bodies, with_value=False).mean]
+        return self._sample(obs)[0]
 
-    def update(self, batch: dict[str, Tensor]) -> dict[str, float]:
-        """One gradient step of each part on ``batch`` (as :meth:`ReplayBuffer.sample` gives it: ``obs (B, O)``,
-        ``action (B, A)``, ``reward (B,)``, ``next_obs (B, O)``, ``terminated (B,)``), in the paper's order:
-        critics, actor, temperature, then the targets' Polyak step. Returns the mean Q₁ on the batch's
-        actions, the losses, the α they used, and the entropy estimate ``−mean log π(ã|s)``."""
-        obs, action, reward, next_obs, terminated = (batch[k] for k in FIELDS)
-        hyper = self.hyper
-        alpha = self.log_alpha.detach().exp()  # this update's α for the target and the actor loss
+    def update(self, batches: Sequence[dict[str, Tensor]]) -> list[dict[str, float]]:
+        """One gradient step of each part on one minibatch of every body (as :meth:`ReplayBuffer.sample`
+        gives it: ``obs (B, O)``, ``action (B, A)``, ``reward (B,)``, ``next_obs (B, O)``, ``terminated (B,)``),
+        in the paper's order: critics, actor, temperatures, then the targets' Polyak step. Returns per
+        body the mean Q₁ on the batch's actions, its losses, the α they used, and the entropy estimate
+        ``−mean log π(ã|s)``."""
+        obs, action, reward, next_obs, terminated = ([b[k] for b in batches] for k in FIELDS)
+        hyper, n = self.hyper, len(batches)
+        alpha = self.log_alpha.detach().exp()  # this update's α of each body, for its target and actor loss
 
-        # Critics. The target reads the actor on s′ and the target critics, and takes no gradient.
+        # Critics. The targets read the actor on s′ and the target critics, and take no gradient.
         with torch.no_grad():
-            next_mean, next_log_std = self.actor(next_obs)
-            next_action, next_log_prob = squashed_gaussian_sample(next_mean, next_log_std, self._noise(next_mean))
-            next_q = self.target_critic(next_obs, next_action)
-            y = critic_target(reward, terminated, next_q[0], next_q[1], next_log_prob, alpha, hyper.gamma)
-        q = self.critic(obs, action)
-        loss_q = critic_loss(q[0], q[1], y)
+            next_action, next_log_prob = self._sample(next_obs)
+            targets = []
+            for i in self.bodies:
+                next_q = self.target_critics[i](next_obs[i], next_action[i])
+                targets.append(critic_target(reward[i], terminated[i], next_q[0], next_q[1], next_log_prob[i],
+                                             alpha[i], hyper.gamma))  # fmt: skip
+        qs = [self.critics[i](obs[i], action[i]) for i in self.bodies]
+        losses_q = [critic_loss(q[0], q[1], y) for q, y in zip(qs, targets)]
         self.critic_optimizer.zero_grad(set_to_none=True)
-        loss_q.backward()
+        (sum(losses_q) / n).backward()
         self.critic_optimizer.step()
 
         # Actor. Its one pass on s gives ã for L_π and log π for L_α too. The critics, just stepped, are
         # held fixed: with their weights out of the graph the backward reaches ã but computes no weight
         # gradients that would only be thrown away.
-        mean, log_std = self.actor(obs)
-        pi_action, log_prob = squashed_gaussian_sample(mean, log_std, self._noise(mean))
-        self.critic.requires_grad_(False)
+        pi_action, log_prob = self._sample(obs)
+        self.critics.requires_grad_(False)
         try:
-            q_pi = self.critic(obs, pi_action)
+            q_pi = [self.critics[i](obs[i], pi_action[i]) for i in self.bodies]
         finally:
-            self.critic.requires_grad_(True)
-        loss_pi = actor_loss(log_prob, q_pi[0], q_pi[1], alpha)
+            self.critics.requires_grad_(True)
+        losses_pi = [actor_loss(lp, q[0], q[1], alpha[i]) for i, (lp, q) in enumerate(zip(log_prob, q_pi))]
         self.actor_optimizer.zero_grad(set_to_none=True)
-        loss_pi.backward()
+        (sum(losses_pi) / n).backward()
         self.actor_optimizer.step()
 
-        metrics: dict[str, float] = {}
-        if self.alpha_optimizer is not None:
-            loss_alpha = alpha_loss(self.log_alpha, log_prob, self.target_entropy)
+        losses_alpha: list[Tensor] = []
+        if self.alpha_optimizer is not None:  # each body's α is its own: their losses add
+            losses_alpha = [alpha_loss(self.log_alpha[i], lp, self.target_entropy[i]) for i, lp in enumerate(log_prob)]
             self.alpha_optimizer.zero_grad(set_to_none=True)
-            loss_alpha.backward()
+            sum(losses_alpha).backward()
             self.alpha_optimizer.step()
-            metrics["alpha_loss"] = float(loss_alpha.detach())
 
         polyak_update(self.target_params, self.critic_params, hyper.tau)
-        return {
-            "q1_mean": float(q[0].detach().mean()),
-            "critic_loss": float(loss_q.detach()),
-            "actor_loss": float(loss_pi.detach()),
-            "alpha": float(alpha),
-            "entropy": float(-log_prob.detach().mean()),
-            **metrics,
-        }
+        return [
+            {
+                "q1_mean": float(qs[i][0].detach().mean()),
+                "critic_loss": float(losses_q[i].detach()),
+                "actor_loss": float(losses_pi[i].detach()),
+                "alpha": float(alpha[i]),
+                "entropy": float(-log_prob[i].detach().mean()),
+                **({"alpha_loss": float(losses_alpha[i].detach())} if losses_alpha else {}),
+            }
+            for i in self.bodies
+        ]
 
     # ------------------------------------------------------------------ state
     def state_dict(self) -> dict:
-        """Everything an update reads or changes: the networks, the targets, log α, the three optimisers'
-        states (the temperature's ``None`` when α is fixed) and the noise generator's state (``None``
-        when the global generator is used). Tensors are the live ones, as PyTorch's ``state_dict`` gives
-        them: save the dict (``torch.save``) before the next update."""
+        """Everything an update reads or changes: the actor, the critics and their targets, log α, the
+        three optimisers' states (the temperature's ``None`` when α is fixed) and the noise generator's
+        state (``None`` when the global generator is used). Tensors are the live ones, as PyTorch's
+        ``state_dict`` gives them: save the dict (``torch.save``) before the next update."""
         return {
             "actor": self.actor.state_dict(),
-            "critic": self.critic.state_dict(),
-            "target_critic": self.target_critic.state_dict(),
+            "critics": self.critics.state_dict(),
+            "target_critics": self.target_critics.state_dict(),
             "log_alpha": self.log_alpha.detach().clone(),
             "actor_optimizer": self.actor_optimizer.state_dict(),
             "critic_optimizer": self.critic_optimizer.state_dict(),
@@ -323,8 +358,8 @@ class SAC:
             saved = "fixed" if state["alpha_optimizer"] is None else "learned"
             raise ValueError(f"the saved SAC state has a {saved} α, this learner does not (SACHyper.learn_alpha)")
         self.actor.load_state_dict(state["actor"])
-        self.critic.load_state_dict(state["critic"])
-        self.target_critic.load_state_dict(state["target_critic"])
+        self.critics.load_state_dict(state["critics"])
+        self.target_critics.load_state_dict(state["target_critics"])
         with torch.no_grad():
             self.log_alpha.copy_(state["log_alpha"])
         self.actor_optimizer.load_state_dict(copy.deepcopy(state["actor_optimizer"]))
