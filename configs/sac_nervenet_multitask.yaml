@@ -5,7 +5,9 @@
 #   mtnerve train --config configs/sac_nervenet_multitask.yaml
 # Cost: a gradient step passes 2 x 256 samples of every body through the graph network (s and s'),
 # against PPO's 10 passes per sample over a 2048-sample batch; at one update per env step that is about
-# 9 env steps/s over three walkers on a busy 2-vCPU AMD EPYC, so budgets here are far below the MLP's.
+# 9 env steps/s over three walkers on a busy 2-vCPU AMD EPYC (600k steps: 18 h). So this config takes
+# one update per 4 env steps of each body (updates_per_step 0.25, SB3's train_freq 4), the one setting
+# here away from SAC's standard, chosen for the budget, not tuned.
 algo: sac
 model:
   kind: nervenet
@@ -19,11 +21,11 @@ sac:
   batch_size: 256
   buffer_size: 1000000
   learning_starts: 10000
-  updates_per_step: 1.0
+  updates_per_step: 0.25
   hidden: [256, 256]
   steps_per_iteration: 1000
 train:
-  total_steps: 600000
+  total_steps: 400000
   seed: 0
   torch_threads: 1
   checkpoint_every: 10
