@@ -225,3 +225,28 @@ def test_pause_stops_a_runs_training_process_and_unpause_continues_it(tmp_path):
         proc.kill()
         proc.wait()
     assert campaign.trainer_pids(run_dir) == [] and campaign.pause_runs([camp], pause=True) == []
+
+
+def test_table2_divides_by_the_better_single_task_run_and_shows_the_linear_reading_beside_it():
+    """Where a walker has finished single-task runs under both schedules, the ratio takes the better one
+    as its denominator (the conservative reading) and gives the ratio to the linear run as /linear."""
+    import table2
+
+    walkers = table2.WALKERS
+
+    def run(name, ws, ret, schedule="linear"):
+        row = {"global_step": 1000}
+        for w in ws:
+            row.update({f"return/{w}": ret, f"distance/{w}": 1.0})
+        rows = [row]
+        return table2.Run(name, "nervenet", list(ws), 0, rows, 1.0, schedule)
+
+    runs = [run("mt", walkers, 1200.0)]
+    runs += [run(f"st-{w}", [w], 1000.0) for w in walkers]
+    runs += [run(f"st-kl-{w}", [w], 1500.0 if w == "Ostrich" else 800.0, "kl_adaptive") for w in walkers]
+    text, mean = table2.tables(runs, last=40)
+    row = next(line for line in text.splitlines() if line.startswith("| NerveNet multi-task"))
+    assert "1200 (1.0 m), 80% (/linear 120%)" in row  # Ostrich: the KL run is better, 1200 / 1500
+    assert row.count("120% (/linear 120%)") == 4  # elsewhere the linear run is the better one
+    assert mean == pytest.approx((80 + 4 * 120) / 5)
+    assert "| NerveNet (KL-adaptive lr) single-task, seed 0 |" in text

@@ -1,7 +1,8 @@
 #!/usr/bin/env python
 """Table 2 of the NerveNet paper in our numbers, from a campaign's run directories, and its curves.
 
-    python tools/table2.py configs/campaigns/table2.yaml --doc docs/RESULTS.md --plot docs/table2_curves.png
+    python tools/table2.py configs/campaigns/table2.yaml configs/campaigns/table2_kl.yaml \
+        --doc docs/RESULTS.md --plot docs/table2_curves.png
 
 Each run directory of the campaign is classed by its resolved ``config.yaml``: a multi-task run (all
 five walkers) by its model kind, a single-task run by its model kind and walker. A run's reward on a
@@ -12,6 +13,12 @@ seeds alone once one has finished, so a seed still training does not pull the me
 multi-task ÷ single-task of the same model (MLP Sharing's denominator is the single-task MLP), given
 once the single-task run has finished; a run that has not reached its total is marked with the share
 of it done.
+
+Runs are also told apart by their learning-rate schedule (``ppo.lr_schedule``: the shipped configs'
+"linear", or the paper's "kl_adaptive"). Where a walker has finished single-task runs of both, the
+ratio divides by the better of them (the conservative reading, the headline's), and the ratio to the
+linear run, the reading before the paper's rule was run, stands beside it in brackets: ``70% (/linear
+95%)``.
 
 Writes the Markdown between ``<!-- table2:begin -->`` and ``<!-- table2:end -->`` in ``--doc`` (or
 prints it), and one learning-curve panel per walker to ``--plot``: every multi-task model (reward
@@ -53,6 +60,7 @@ class Run:
     seed: int
     rows: list[dict]
     done: float  # share of the run's total steps reached
+    schedule: str = "linear"  # ppo.lr_schedule
 
     @property
     def multitask(self) -> bool:
@@ -63,19 +71,24 @@ class Run:
         return sum(values) / len(values) if values else None
 
 
-def read_runs(campaign_file: Path) -> list[Run]:
-    campaign = load_campaign(campaign_file)
+def read_runs(*campaign_files: Path) -> list[Run]:
     runs = []
-    for spec in campaign.runs:
-        run_dir = campaign.run_dir(spec)
-        rows = metrics_rows(run_dir)
-        if not rows:
-            continue
-        cfg = yaml.safe_load((run_dir / "config.yaml").read_text())
-        target = target_steps(run_dir) or 1
-        runs.append(Run(spec.name, cfg["model"]["kind"], cfg["env"]["walkers"], cfg["train"]["seed"], rows,
-                        rows[-1]["global_step"] / target))  # fmt: skip
+    for campaign_file in campaign_files:
+        campaign = load_campaign(campaign_file)
+        for spec in campaign.runs:
+            run_dir = campaign.run_dir(spec)
+            rows = metrics_rows(run_dir)
+            if not rows:
+                continue
+            cfg = yaml.safe_load((run_dir / "config.yaml").read_text())
+            target = target_steps(run_dir) or 1
+            schedule = cfg.get("ppo", {}).get("lr_schedule", "linear")
+            runs.append(Run(spec.name, cfg["model"]["kind"], cfg["env"]["walkers"], cfg["train"]["seed"], rows,
+                            rows[-1]["global_step"] / target, schedule))  # fmt: skip
     return runs
+
+
+SCHEDULE_LABELS = {"linear": "", "kl_adaptive": " (KL-adaptive lr)", "constant": " (constant lr)"}
 
 
 def _mean(xs: list[float | None]) -> float | None:
@@ -93,52 +106,62 @@ def _progress(runs: list[Run]) -> str:
 
 
 def tables(runs: list[Run], last: int) -> tuple[str, float]:
-    multi: dict[str, list[Run]] = {}
-    single: dict[tuple[str, str], Run] = {}
+    multi: dict[tuple[str, str], list[Run]] = {}
+    single: dict[tuple[str, str], list[Run]] = {}
     for r in runs:
         if r.multitask:
-            multi.setdefault(r.kind, []).append(r)
+            multi.setdefault((r.kind, r.schedule), []).append(r)
         else:
-            single[(r.kind, r.walkers[0])] = r
+            single.setdefault((r.kind, r.walkers[0]), []).append(r)
+    two = any(len({r.schedule for r in rs if r.done >= 1}) > 1 for rs in single.values())
     lines = [f"Reward: mean episode return over the last {last} iterations (metres per episode in brackets); "
-             "ratio: multi-task ÷ single-task of the same model, the paper's in brackets.", ""]  # fmt: skip
+             "ratio: multi-task ÷ single-task of the same model, the paper's in brackets"
+             + (", over the better of the walker's single-task runs (linear and KL-adaptive lr), with the ratio "
+                "to the linear one as `/linear`" if two else "") + ".", ""]  # fmt: skip
     lines.append("| model | " + " | ".join(WALKERS) + " | mean ratio |")
     lines.append("|---" * (len(WALKERS) + 2) + "|")
     nervenet_mean = math.nan
-    for kind in ["nervenet", "mlp_sharing", "mlp_aggregation", "treenet"]:
-        everyone = multi.get(kind)
+    for kind, schedule in [(k, s) for k in ["nervenet", "mlp_sharing", "mlp_aggregation", "treenet"]
+                           for s in SCHEDULE_LABELS]:  # fmt: skip
+        everyone = multi.get((kind, schedule))
         if not everyone:
             continue
         group = [r for r in everyone if r.done >= 1] or everyone  # the finished seeds, once there are any
         seeds = ", ".join(str(r.seed) for r in sorted(group, key=lambda r: r.seed))
         later = sorted(r.seed for r in everyone if r not in group)
-        cells, ratios = [], []
+        cells, ratios, linear_ratios = [], [], []
         for i, w in enumerate(WALKERS):
             ret = _mean([r.final("return", w, last) for r in group])
             dist = _mean([r.final("distance", w, last) for r in group])
             cell = f"{_fmt(ret)} ({_fmt(dist, 1)} m)"
-            den_run = single.get((SINGLE_OF.get(kind, ""), w))
-            den = den_run.final("return", w, last) if den_run else None
-            if ret is not None and den is not None and den > 0 and den_run.done >= 1:  # finished denominators only
-                ratios.append(100 * ret / den)
-                cell += f", {100 * ret / den:.0f}%"
+            dens = {d.schedule: d.final("return", w, last) for d in single.get((SINGLE_OF.get(kind, ""), w), [])
+                    if d.done >= 1 and d.final("return", w, last)}  # finished denominators only  # fmt: skip
+            if ret is not None and dens and max(dens.values()) > 0:
+                ratios.append(100 * ret / max(dens.values()))
+                cell += f", {ratios[-1]:.0f}%"
+                if len(dens) > 1 and dens.get("linear", 0) > 0:
+                    linear_ratios.append(100 * ret / dens["linear"])
+                    cell += f" (/linear {linear_ratios[-1]:.0f}%)"
             if kind in PAPER_RATIO:
                 cell += f" [{PAPER_RATIO[kind][i]:.0f}%]"
             cells.append(cell)
         mean_ratio = sum(ratios) / len(ratios) if len(ratios) == len(WALKERS) else None
-        if kind == "nervenet" and mean_ratio is not None:
+        if kind == "nervenet" and schedule == "linear" and mean_ratio is not None:
             nervenet_mean = mean_ratio
         paper = f" [{PAPER_MEAN[kind]:.1f}%]" if kind in PAPER_MEAN else ""
-        label = f"{LABELS[kind]} multi-task, seed{'s' if len(group) > 1 else ''} {seeds}{_progress(group)}"
+        if len(linear_ratios) == len(WALKERS):
+            paper = f" (/linear {sum(linear_ratios) / len(linear_ratios):.1f}%)" + paper
+        label = (f"{LABELS[kind]}{SCHEDULE_LABELS[schedule]} multi-task, seed{'s' if len(group) > 1 else ''} "
+                 f"{seeds}{_progress(group)}")  # fmt: skip
         if later:
             label += f" (seed{'s' if len(later) > 1 else ''} {', '.join(map(str, later))} training: per seed below)"
         lines.append(
             f"| {label} | " + " | ".join(cells) + f" | {_fmt(mean_ratio, 1)}{'%' if mean_ratio else ''}{paper} |"
         )
-    for kind in ["nervenet", "mlp"]:
+    for kind, schedule in [(k, s) for k in ["nervenet", "mlp"] for s in SCHEDULE_LABELS]:
         cells, have = [], []
         for w in WALKERS:
-            r = single.get((kind, w))
+            r = next((x for x in single.get((kind, w), []) if x.schedule == schedule), None)
             if r is None:
                 cells.append("–")
                 continue
@@ -147,7 +170,9 @@ def tables(runs: list[Run], last: int) -> tuple[str, float]:
                 f"{_fmt(r.final('return', w, last))} ({_fmt(r.final('distance', w, last), 1)} m){_progress([r])}"
             )
         if have:
-            lines.append(f"| {LABELS[kind]} single-task, seed 0 | " + " | ".join(cells) + " | |")
+            lines.append(
+                f"| {LABELS[kind]}{SCHEDULE_LABELS[schedule]} single-task, seed 0 | " + " | ".join(cells) + " | |"
+            )
     lines.append("")
     lines.append("Per seed (multi-task):")
     lines.append("")
@@ -216,16 +241,17 @@ def write_between_markers(doc: Path, text: str, begin: str = BEGIN, end: str = E
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("campaign", type=Path, help="campaign file, e.g. configs/campaigns/table2.yaml")
+    p.add_argument("campaign", type=Path, nargs="+",
+                   help="campaign files, e.g. configs/campaigns/table2.yaml configs/campaigns/table2_kl.yaml")  # fmt: skip
     p.add_argument("--last", type=int, default=40, help="logged iterations averaged per run (default 40, the paper's)")
     p.add_argument("--doc", type=Path, help="Markdown file whose table2 section is rewritten (else printed)")
     p.add_argument("--plot", type=Path, help="PNG of the learning curves, one panel per walker")
     args = p.parse_args(argv)
     if args.last < 1:
         p.error("--last must be at least 1")
-    runs = read_runs(args.campaign)
+    runs = read_runs(*args.campaign)
     if not runs:
-        raise SystemExit(f"error: no run of {args.campaign} has logged an iteration yet")
+        raise SystemExit(f"error: no run of {' '.join(map(str, args.campaign))} has logged an iteration yet")
     text, nervenet_mean = tables(runs, args.last)
     if args.doc:
         write_between_markers(args.doc, text)
