@@ -3,10 +3,14 @@
 
     python tools/render.py --checkpoint C (--env ID | --xml PATH) --out FILE.mp4|FILE.gif [--steps N] [--seed S]
 
-Renders ``WalkerEnv(..., render_mode="rgb_array")`` offscreen (MUJOCO_GL=egl) with a camera that
-tracks the torso, and plays back in real time (every k-th control step at --fps). MP4 needs
-ffmpeg (the ``imageio-ffmpeg`` package); without it the video is written as a GIF beside the
-requested path, and the message says so.
+Renders ``WalkerEnv(..., render_mode="rgb_array")`` offscreen (MUJOCO_GL=egl) at 640×480 with a
+camera that tracks the torso from the side, over the whole episode (1000 control steps, 8 s on a
+walker) unless --steps cuts it short, and plays back in real time (every k-th control step at
+--fps). The walkers and the family bodies are drawn over a checkered floor of 0.5 m squares under a
+sky, so a body that moves can be told from one that stands. --width and --height go up to the
+model's offscreen buffer: 1280×960 for those bodies, MuJoCo's default 640×480 for a file that does
+not set ``<visual><global offwidth offheight>``. MP4 needs ffmpeg (the ``imageio-ffmpeg`` package);
+without it the video is written as a GIF beside the requested path, and the message says so.
 """
 
 from __future__ import annotations
@@ -48,7 +52,7 @@ def write_video(frames: list[np.ndarray], out: Path, fps: float) -> Path:
 
 
 def render(
-    checkpoint, out: Path, env_id=None, xml_file=None, steps=1000, seed=0, fps=25.0, width=480, height=352
+    checkpoint, out: Path, env_id=None, xml_file=None, steps=1000, seed=0, fps=25.0, width=640, height=480
 ) -> Path:
     from mtnerve.evaluate import make_eval_env, run_episode
     from mtnerve.inference import load_policy
@@ -92,8 +96,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--steps", type=int, default=1000, help="at most this many control steps (default 1000)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--fps", type=float, default=25.0)
-    p.add_argument("--width", type=int, default=480)
-    p.add_argument("--height", type=int, default=352)
+    p.add_argument("--width", type=int, default=640)
+    p.add_argument("--height", type=int, default=480)
     args = p.parse_args(argv)
     import torch
 

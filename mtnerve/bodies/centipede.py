@@ -20,6 +20,7 @@ it adds nothing to the observation.
 
 from __future__ import annotations
 
+from mtnerve.bodies import scene
 from mtnerve.morphology import PASSIVE_JOINTS_TEXT  # the custom text that names passive joints
 
 TORSO_RADIUS = 0.25
@@ -91,6 +92,7 @@ def _torso(k: int, torsos: int, indent: str) -> str:
         # The free root carries no damping or armature (the defaults are for the hinges).
         lines.append(f'{inner}<joint name="root" type="free" limited="false" damping="0" armature="0"/>\n')
         lines.append(f'{inner}<site name="imu" size="0.02"/>\n')
+        lines.append(f"{inner}{scene.SPOT}\n")  # the light that follows the body (a render's look alone)
     else:
         hinge = f'type="hinge" pos="{-TORSO_RADIUS} 0 0"'
         lines.append(
@@ -126,14 +128,15 @@ def centipede_xml(n: int, crippled: bool = False) -> str:
         f'<mujoco model="{name}">\n'
         '  <compiler angle="degree" inertiafromgeom="true"/>\n'
         '  <option integrator="RK4" timestep="0.01"/>\n'
+        f"{scene.VISUAL_AND_ASSETS}"  # the look of the scene (visual alone)
         "  <default>\n"
         '    <joint damping="1" armature="1" limited="true"/>\n'
         '    <geom conaffinity="0" condim="3" density="25" friction="1.5 0.1 0.1" margin="0.01" rgba="0.8 0.6 0.4 1"/>\n'
         '    <motor ctrllimited="true" ctrlrange="-1 1"/>\n'
         "  </default>\n"
         "  <worldbody>\n"
-        '    <light directional="true" diffuse="1 1 1" pos="0 0 5" dir="0 0 -1"/>\n'
-        '    <geom name="floor" type="plane" size="100 100 1" conaffinity="1" rgba="0.8 0.9 0.8 1"/>\n'
+        f"    {scene.SUN}\n"
+        f'    <geom name="floor" type="plane" size="100 100 1" conaffinity="1" {scene.FLOOR_MATERIAL}/>\n'
         + _torso(0, torsos, "    ")
         + "  </worldbody>\n"
         "  <actuator>\n" + motors + "  </actuator>\n"

@@ -9,6 +9,8 @@ Swimmer physics: MuJoCo's fluid model at viscosity 0.1 and density 4000, contact
 
 from __future__ import annotations
 
+from mtnerve.bodies import scene
+
 SEGMENT_LENGTH = 1.0
 SEGMENT_RADIUS = 0.1
 HINGE_RANGE = (-100, 100)
@@ -35,6 +37,7 @@ def _segment(k: int, n: int, indent: str) -> str:
                 f'{inner}<joint name="slide_x" type="slide" axis="1 0 0"/>\n',
                 f'{inner}<joint name="slide_y" type="slide" axis="0 1 0"/>\n',
                 f'{inner}<joint name="rot_z" type="hinge" axis="0 0 1"/>\n',
+                f"{inner}{scene.SPOT}\n",  # the light that follows the body (a render's look alone)
                 f'{inner}<geom name="head" type="capsule" fromto="{half} 0 0 {-half} 0 0" size="{SEGMENT_RADIUS}"/>\n']  # fmt: skip
         body = "".join(head)
     else:  # segment 1 hangs from the head's rear end, each later one from its parent's
@@ -58,13 +61,14 @@ def snake_xml(n: int) -> str:
         '  <option integrator="RK4" timestep="0.01" density="4000" viscosity="0.1">\n'
         '    <flag contact="disable"/>\n'
         "  </option>\n"
+        f"{scene.VISUAL_AND_ASSETS}"  # the look of the scene (visual alone)
         "  <default>\n"
         '    <joint armature="0.1"/>\n'
         '    <geom density="1000" contype="0" conaffinity="0" rgba="0.8 0.6 0.4 1"/>\n'
         "  </default>\n"
         "  <worldbody>\n"
-        '    <light directional="true" diffuse="1 1 1" pos="0 0 5" dir="0 0 -1"/>\n'
-        '    <geom name="floor" type="plane" pos="0 0 -0.1" size="100 100 0.1" rgba="0.8 0.9 0.8 1"/>\n'
+        f"    {scene.SUN}\n"
+        f'    <geom name="floor" type="plane" pos="0 0 -0.1" size="100 100 0.1" {scene.FLOOR_MATERIAL}/>\n'
         + _segment(0, n, "    ")
         + "  </worldbody>\n"
         "  <actuator>\n" + motors + "  </actuator>\n"
