@@ -159,7 +159,8 @@ def check_compatible(ckpt: dict[str, Any], cfg: Config, bodies) -> None:
         raise CheckpointError(f"{where}: the checkpoint was written by algo: {saved.get('algo', 'ppo')}, "
                               f"the config trains algo: {cfg.algo}")  # fmt: skip
     fixed = [("env", "envs_per_walker")]
-    fixed += [("ppo", "norm_obs"), ("ppo", "norm_reward")] if cfg.algo == "ppo" else [("sac", "hidden")]
+    fixed += {"ppo": [("ppo", "norm_obs"), ("ppo", "norm_reward")], "sac": [("sac", "hidden")],
+              "diayn": [("sac", "hidden"), ("diayn", "skills"), ("diayn", "prior"), ("diayn", "hidden")]}[cfg.algo]  # fmt: skip
     changed = [
         (f"{a}.{b}", saved.get(a, {}).get(b), now[a][b]) for a, b in fixed if saved.get(a, {}).get(b) != now[a][b]
     ]
@@ -202,7 +203,7 @@ def restore_policy(ckpt: dict[str, Any] | str | Path, xml_substitutes: list[str]
     cfg = config_from_dict(ckpt["config"], warn_ignored=False, near=ckpt.get("path"), xml_substitutes=xml_substitutes)
     bodies = task_morphologies(cfg.env, body_nodes=cfg.model.body_nodes)
     check_compatible(ckpt, cfg, bodies)
-    if cfg.algo == "sac":
+    if cfg.algo in ("sac", "diayn"):
         from mtnerve.sac.policy import SACPolicy
 
         policy = SACPolicy(cfg, bodies)

@@ -140,7 +140,29 @@ class SACConfig:
     save_buffer: bool = True
 
 
-ALGOS = ("ppo", "sac")
+@dataclass
+class DIAYNConfig:
+    """DIAYN (``algo: diayn``: skills without a reward, Eysenbach et al. 2019), SAC underneath with the
+    ``sac:`` section's settings but its temperature: see mtnerve/diayn/skills.py.
+
+    skills: K, the number of skills; z is drawn uniformly for each episode and held through it.
+    alpha: SAC's temperature, fixed (the paper's 0.1); ``sac.alpha`` and ``sac.learn_alpha`` are not read.
+    prior: what the discriminator q(z | s′) sees of a state: "obs" (the body's whole observation) or
+        "xvel_height" (the torso's forward velocity and height, for the planar walkers).
+    hidden: hidden widths of the discriminator (a ReLU MLP per body).
+    lr: Adam's learning rate of the discriminator.
+    """
+
+    skills: int = 20
+    alpha: float = 0.1
+    prior: str = "obs"
+    hidden: list[int] = field(default_factory=lambda: [256, 256])
+    lr: float = 3e-4
+
+
+ALGOS = ("ppo", "sac", "diayn")
+SECTIONS = {"ppo": ("ppo",), "sac": ("sac",), "diayn": ("sac", "diayn")}  # each learner's own sections
+DIAYN_PRIORS = ("obs", "xvel_height")
 
 
 @dataclass
@@ -261,6 +283,7 @@ class Config:
     model: ModelConfig = field(default_factory=ModelConfig)
     ppo: PPOConfig = field(default_factory=PPOConfig)
     sac: SACConfig = field(default_factory=SACConfig)
+    diayn: DIAYNConfig = field(default_factory=DIAYNConfig)
     env: EnvConfig = field(default_factory=EnvConfig)
     train: TrainConfig = field(default_factory=TrainConfig)
     wandb: WandbConfig = field(default_factory=WandbConfig)
@@ -270,8 +293,10 @@ class Config:
         so a saved config or checkpoint holds no path of this machine's."""
         d = asdict(self)
         d["env"]["xml_files"] = [portable_path(x) for x in self.env.xml_files]
-        # Only the chosen learner's section: the other's settings would read as if they did something.
-        del d["sac" if self.algo == "ppo" else "ppo"]
+        # Only the chosen learner's sections: the others' settings would read as if they did something.
+        for section in ("ppo", "sac", "diayn"):
+            if section not in SECTIONS[self.algo]:
+                del d[section]
         if self.algo == "ppo":
             del d["algo"]  # a PPO run's config reads as it did before there was a choice
         return d
@@ -414,9 +439,19 @@ def _check_values(cfg: Config) -> None:
         need(value in options, key, f"must be one of {list(options)}, got {value!r}")
 
     p, e, t, m = cfg.ppo, cfg.env, cfg.train, cfg.model
-    if cfg.algo == "sac":
+    if cfg.algo in ("sac", "diayn"):
         _check_sac(cfg, need)
-    else:
+    if cfg.algo == "diayn":
+        d = cfg.diayn
+        need(d.skills >= 2, "diayn.skills", f"needs at least 2 skills to tell apart, got {d.skills}")
+        need(d.alpha > 0.0, "diayn.alpha", f"must be positive, got {d.alpha}")
+        need(d.prior in DIAYN_PRIORS, "diayn.prior", f"must be one of {list(DIAYN_PRIORS)}, got {d.prior!r}")
+        need(bool(d.hidden) and all(h > 0 for h in d.hidden), "diayn.hidden", f"needs positive widths, got {d.hidden}")
+        need(d.lr > 0.0, "diayn.lr", f"must be positive, got {d.lr}")
+        need(cfg.model.kind == "mlp", "model.kind",
+             f"algo: diayn drives model.kind 'mlp' (SAC's MLP with the skill's one-hot beside the observation) "
+             f"so far, got {cfg.model.kind!r}")  # fmt: skip
+    if cfg.algo == "ppo":
         need(m.log_std != "state", "model.log_std",
              "'state' is SAC's actor (algo: sac); PPO's log std is 'shared' or 'per_stem'")  # fmt: skip
     choice(m.kind, MODEL_KINDS, "model.kind")
@@ -644,14 +679,15 @@ def _check_learner_sections(data: dict[str, Any]) -> None:
     algo = data.get("algo", "ppo")
     if algo not in ALGOS:
         raise ConfigError(f"algo: must be one of {list(ALGOS)}, got {algo!r}")
-    for section, learner in (("ppo", "ppo"), ("sac", "sac")):
+    for section in ("ppo", "sac", "diayn"):
         raw = data.get(section)
-        if learner != algo and raw:
+        if section not in SECTIONS[algo] and raw:
             key = next(iter(raw)) if isinstance(raw, dict) else ""
-            own = "ppo" if algo == "ppo" else "sac"
+            learner = next(a for a in ALGOS if section in SECTIONS[a])
+            own = " and ".join(f"{x}:" for x in SECTIONS[algo])
             raise ConfigError(
                 f"{section}.{key}: a setting of algo: {learner}, and this config trains algo: {algo} (its "
-                f"settings are under {own}:); remove the {section}: section, or set algo: {learner}"
+                f"settings are under {own}); remove the {section}: section, or set algo: {learner}"
             )
 
 
@@ -741,6 +777,7 @@ def save_config(cfg: Config, path: str | Path) -> None:
 __all__ = [
     "Config",
     "ConfigError",
+    "DIAYNConfig",
     "EnvConfig",
     "PPOConfig",
     "SACConfig",

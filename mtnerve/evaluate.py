@@ -367,6 +367,7 @@ def add_eval_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentPars
     parser.add_argument("--mass-bodies", nargs="+", metavar="BODY", help="scale only these bodies' mass (e.g. torso)")
     parser.add_argument("--strength-scale", type=_positive, default=1.0, help="multiply every actuator's gear")
     parser.add_argument("--stochastic", action="store_true", help="sample actions instead of the Gaussian mean")
+    parser.add_argument("--skill", type=int, metavar="Z", help="the skill of a skill-conditioned (DIAYN) policy")
     parser.add_argument("--max-steps", type=_count, help="cut episodes after this many steps (default: env limit)")
     parser.add_argument("--json", action="store_true", help="print the per-episode results as one JSON object")
     parser.add_argument(
@@ -405,6 +406,15 @@ def run_eval(args: argparse.Namespace) -> int:
     try:
         env_options = parse_env_options(args.env_option)
         policy = load_policy(args.checkpoint, [args.xml] if args.xml is not None else None)
+        if args.skill is not None or policy.skills:
+            if policy.skills and args.skill is None:
+                raise EvalError(f"the checkpoint's policy has {policy.skills} skills: choose one with --skill Z "
+                                f"(0..{policy.skills - 1})")  # fmt: skip
+            if not policy.skills:
+                raise EvalError(f"--skill {args.skill}: the checkpoint's policy has no skills (not a DIAYN run)")
+            if not 0 <= args.skill < policy.skills:
+                raise EvalError(f"--skill {args.skill}: the policy has skills 0..{policy.skills - 1}")
+            policy.skill = args.skill
         result = evaluate(
             policy,
             env_id=args.env,
@@ -426,7 +436,8 @@ def run_eval(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps(result.to_dict()))
     else:
-        print(f"checkpoint: {policy.path} (model {policy.model_kind}, step {policy.global_step})")
+        skill = f", skill {policy.skill} of {policy.skills}" if policy.skills else ""
+        print(f"checkpoint: {policy.path} (model {policy.model_kind}, step {policy.global_step}{skill})")
         print(result.summary())
     return 0
 

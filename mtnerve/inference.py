@@ -57,6 +57,7 @@ class LoadedPolicy:
     config: Config
     path: str = ""
     global_step: int = 0
+    skill: int | None = None  # a skill-conditioned (DIAYN) policy's skill, when act is given none
     _bodies: dict[Morphology, Body] = field(default_factory=dict, repr=False)
 
     @property
@@ -140,6 +141,25 @@ class LoadedPolicy:
                 x = self.obs_normalizer.normalize(x, morphology)
             return self.policy.joint_states([x], [body])[0].float().numpy()
 
+    @property
+    def skills(self) -> int:
+        """K of a skill-conditioned (DIAYN) policy, 0 for any other."""
+        return int(getattr(self.policy, "skills", 0))
+
+    def _with_skill(self, x: Tensor, skill: int | None) -> Tensor:
+        """Observations ``(k, O)`` with the skill's one-hot after them, for a skill-conditioned policy."""
+        if not self.skills:
+            if skill is not None:
+                raise ValueError(f"skill={skill}: this policy (model {self.model_kind!r}) has no skills")
+            return x
+        if skill is None or not 0 <= int(skill) < self.skills:
+            raise ValueError(
+                f"this policy is skill-conditioned: give skill=Z with Z in 0..{self.skills - 1}, got {skill}"
+            )
+        code = torch.zeros(x.shape[0], self.skills, dtype=x.dtype)
+        code[:, int(skill)] = 1.0
+        return torch.cat([x, code], dim=1)
+
     def act(
         self,
         obs: np.ndarray | Tensor,
@@ -149,6 +169,7 @@ class LoadedPolicy:
         low: float | np.ndarray | None = None,
         high: float | np.ndarray | None = None,
         generator: torch.Generator | None = None,
+        skill: int | None = None,
     ) -> np.ndarray:
         """Raw observations of ``morphology`` → actions clipped to ``[low, high]`` (by default the
         body's control range, ``morphology.action_low`` / ``action_high``: its environment's action space).
@@ -156,6 +177,7 @@ class LoadedPolicy:
         obs: ``(k, obs_dim)`` for ``k`` environments of the body, or one ``(obs_dim,)`` observation.
         Returns ``(k, act_dim)`` (or ``(act_dim,)``) float32 numpy actions in the body's actuator order:
         the Gaussian mean when ``deterministic``, else a sample (from ``generator`` if given).
+        skill: the skill of a skill-conditioned (DIAYN) policy, ``0 … skills − 1`` (by default :attr:`skill`).
         """
         body = self._body(morphology)
         x = torch.as_tensor(obs, dtype=torch.float32)
@@ -170,6 +192,7 @@ class LoadedPolicy:
         with torch.inference_mode():
             if self.obs_normalizer is not None:
                 x = self.obs_normalizer.normalize(x, morphology)
+            x = self._with_skill(x, self.skill if skill is None else skill)
             out = self.policy([x], [body], with_value=False)
             action = out.mean[0]
             if not deterministic:

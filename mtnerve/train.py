@@ -359,7 +359,7 @@ def train(
     """
     if resume and init_from is not None:
         raise TrainingError("--init-from starts a new run; a resumed run already has its weights")
-    if cfg.algo == "sac":
+    if cfg.algo in ("sac", "diayn"):  # DIAYN is SAC with skills
         from mtnerve.train_sac import train_sac  # the other learner's loop, on the same run machinery
 
         return train_sac(cfg, run_dir, resume=resume, max_iterations=max_iterations, init_from=init_from)

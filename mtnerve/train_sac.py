@@ -15,6 +15,11 @@ progress bar), and every ``train.checkpoint_every`` rows a checkpoint, with the 
 without them (a clone that holds only what was committed) refills each buffer under the current policy
 before it learns on, and its metrics row says so (``replay_refilled``). The run directory, metrics,
 checkpoints and wandb are the same as PPO's (:mod:`mtnerve.rundir`).
+
+``algo: diayn`` is this loop with skills (:class:`mtnerve.diayn.skills.SkillLearner`): every env holds a
+skill for its episode, the actor and critics see its one-hot beside the observation, the buffer keeps
+the skill and the discriminator's view of ``s′``, and each minibatch's reward is DIAYN's, computed with
+the current discriminator, which then takes its own step on the same minibatch.
 """
 
 from __future__ import annotations
@@ -40,6 +45,7 @@ from mtnerve.checkpoint import (
     set_rng_state,
 )
 from mtnerve.config import Config, save_config
+from mtnerve.diayn.skills import SkillLearner, prior_columns
 from mtnerve.distributed import SINGLE, launched_world
 from mtnerve.envs.group import EnvStepper, Episode, TaskEnvs, build_tasks, reset_tasks, task_names
 from mtnerve.progress import bar_text, progress, summary_from_metrics
@@ -55,7 +61,7 @@ from mtnerve.rundir import (
     to_cpu,
     wandb_run,
 )
-from mtnerve.sac.buffer import ReplayBuffer
+from mtnerve.sac.buffer import FIELDS, ReplayBuffer
 from mtnerve.sac.policy import SACPolicy
 from mtnerve.sac.sac import SAC, SACHyper
 
@@ -78,6 +84,7 @@ class SACRun:
     episodes: EpisodeWindows
     sample_rng: np.random.Generator  # the minibatches' rows
     explore_rng: np.random.Generator  # the uniform actions before learning starts
+    skills: SkillLearner | None = None  # algo: diayn
     iteration: int = 0
     global_step: int = 0
     update_debt: float = 0.0  # gradient steps owed (fractional when n · updates_per_step is not whole)
@@ -106,6 +113,9 @@ class SACRun:
 
 def hyper(cfg: Config) -> SACHyper:
     s = cfg.sac
+    if cfg.algo == "diayn":  # the paper's fixed temperature
+        return SACHyper(gamma=s.gamma, tau=s.tau, lr=s.lr, batch_size=s.batch_size, hidden=tuple(s.hidden),
+                        alpha=cfg.diayn.alpha, learn_alpha=False)  # fmt: skip
     return SACHyper(gamma=s.gamma, tau=s.tau, lr=s.lr, batch_size=s.batch_size, hidden=tuple(s.hidden),
                     alpha=s.alpha, learn_alpha=s.learn_alpha, target_entropy=s.target_entropy)  # fmt: skip
 
@@ -115,22 +125,31 @@ def build_sac_run(cfg: Config, run_dir: Path) -> SACRun:
     tasks = build_tasks(cfg.env, body_nodes=False, threads=cfg.train.env_threads)
     morphs = [t.morphology for t in tasks]
     policy = SACPolicy(cfg, morphs)
+    k = policy.skills  # 0 unless DIAYN
     noise = torch.Generator().manual_seed(cfg.train.seed * 1_000_003)
-    learner = SAC([(m.obs_dim, m.act_dim) for m in morphs], hyper(cfg), generator=noise, actor=policy)
-    buffers = [ReplayBuffer(cfg.sac.buffer_size, m.obs_dim, m.act_dim) for m in morphs]
+    learner = SAC([(m.obs_dim + k, m.act_dim) for m in morphs], hyper(cfg), generator=noise, actor=policy)
+    skills = None
+    if cfg.algo == "diayn":
+        d = cfg.diayn
+        skills = SkillLearner(d.skills, [t.n for t in tasks], [prior_columns(m, d.prior) for m in morphs],
+                              [m.obs_dim for m in morphs], d.hidden, d.lr, cfg.train.seed)  # fmt: skip
+    extras = [{} if skills is None else {"skill": 1, "next_feat": w} for w in (skills.feature_widths() if skills
+              else [0] * len(morphs))]  # fmt: skip
+    buffers = [ReplayBuffer(cfg.sac.buffer_size, m.obs_dim + k, m.act_dim, e) for m, e in zip(morphs, extras)]
     return SACRun(
         cfg, run_dir, task_names(cfg.env), tasks, EnvStepper(tasks, cfg.train.env_threads), policy, learner,
         buffers, EpisodeWindows(len(tasks)), np.random.default_rng([cfg.train.seed, 1]),
-        np.random.default_rng([cfg.train.seed, 2]),
+        np.random.default_rng([cfg.train.seed, 2]), skills,
     )  # fmt: skip
 
 
 # ---------------------------------------------------------------------- acting and storing
-def act(run: SACRun, learning: bool) -> list[np.ndarray]:
-    """Each body's actions in (−1, 1), ``(n, A)``: uniform before learning starts, else the actor's samples."""
+def act(run: SACRun, obs: list[np.ndarray], learning: bool) -> list[np.ndarray]:
+    """Each body's actions in (−1, 1), ``(n, A)``: uniform before learning starts, else the actor's samples
+    on ``obs`` (the observations, with the skills' one-hots under DIAYN)."""
     if not learning:
         return [run.explore_rng.uniform(-1.0, 1.0, (t.n, t.morphology.act_dim)).astype(np.float32) for t in run.tasks]
-    return [a.numpy() for a in run.learner.act([torch.from_numpy(t.obs) for t in run.tasks])]
+    return [a.numpy() for a in run.learner.act([torch.from_numpy(o) for o in obs])]
 
 
 def to_control_range(task: TaskEnvs, a: np.ndarray) -> np.ndarray:
@@ -141,14 +160,22 @@ def to_control_range(task: TaskEnvs, a: np.ndarray) -> np.ndarray:
 def env_step(run: SACRun, learning: bool) -> list[Episode]:
     """One control step of every env: act, step, store each transition. The finished episodes."""
     obs = [t.obs.copy() for t in run.tasks]  # a batched body's obs array is rewritten in place by the step
-    actions = act(run, learning)
+    if run.skills is not None:
+        obs = [run.skills.condition(i, o) for i, o in enumerate(obs)]
+    actions = act(run, obs, learning)
     stepped = run.stepper.step([to_control_range(t, a) for t, a in zip(run.tasks, actions)])
     finished: list[Episode] = []
     for i, (next_obs, reward, terminated, _, final_obs, done) in enumerate(stepped):
         next_obs = next_obs.copy()
         for j, last in final_obs.items():  # where an episode ended: its true last observation, not the reset one
             next_obs[j] = last
-        run.buffers[i].add(obs[i], actions[i], reward.astype(np.float32), next_obs, terminated.astype(np.float32))
+        extras = {}
+        if run.skills is not None:  # s′ under the transition's skill; the ended envs draw new ones after
+            extras = run.skills.extras(i, next_obs)
+            next_obs = run.skills.condition(i, next_obs)
+            run.skills.episodes_ended(i, sorted(final_obs), [ep.distance for ep in done])
+        run.buffers[i].add(obs[i], actions[i], reward.astype(np.float32), next_obs, terminated.astype(np.float32),
+                           **extras)  # fmt: skip
         finished += done
     return finished
 
@@ -158,6 +185,10 @@ def learn(run: SACRun, stats: dict[str, list[float]]) -> None:
     run.update_debt += run.envs * run.cfg.sac.updates_per_step
     while run.update_debt >= 1.0:
         batches = [buffer.sample(run.cfg.sac.batch_size, run.sample_rng) for buffer in run.buffers]
+        if run.skills is not None:  # DIAYN's reward in place of the task's; the discriminators' step
+            for name, out in zip(run.names, run.skills.relabel_and_learn(batches), strict=True):
+                for k, v in out.items():
+                    stats[f"{k}/{name}"].append(v)
         for name, out in zip(run.names, run.learner.update(batches), strict=True):
             if not math.isfinite(out["critic_loss"]) or not math.isfinite(out["actor_loss"]):
                 last = latest_checkpoint(run.run_dir)
@@ -206,6 +237,7 @@ def save_sac_run(run: SACRun) -> Path:
         "update_debt": run.update_debt,
         "updates": run.updates,
         "replay_sizes": [len(b) for b in run.buffers],
+        "skills": None if run.skills is None else run.skills.state_dict(),
         "rng": rng_state(),
         **run.episodes.state_dict(),
         "envs": [task.state_dict() for task in run.tasks],
@@ -229,6 +261,8 @@ def restore_sac_run(run: SACRun, ckpt: dict[str, Any]) -> bool:
     run.sample_rng.bit_generator.state = ckpt["sample_rng"]
     run.explore_rng.bit_generator.state = ckpt["explore_rng"]
     run.update_debt, run.updates = float(ckpt["update_debt"]), int(ckpt["updates"])
+    if run.skills is not None:
+        run.skills.load_state_dict(ckpt["skills"])
     set_rng_state(ckpt["rng"])
     run.episodes.load_state_dict(ckpt)
     run.iteration, run.global_step = int(ckpt["iteration"]), int(ckpt["global_step"])
@@ -246,7 +280,8 @@ def restore_sac_run(run: SACRun, ckpt: dict[str, Any]) -> bool:
             raise TrainingError(f"{path}: holds {len(buffer)} transitions, its checkpoint says {size}")
     if not found:  # all or none: the refill fills every body alike
         for i, buffer in enumerate(run.buffers):
-            run.buffers[i] = ReplayBuffer(buffer.capacity, buffer.obs_dim, buffer.act_dim)
+            extras = {k: buffer.row_shapes[k][0] for k in buffer.fields[len(FIELDS) :]}
+            run.buffers[i] = ReplayBuffer(buffer.capacity, buffer.obs_dim, buffer.act_dim, extras)
     return found
 
 
@@ -258,6 +293,9 @@ def metrics_row(run: SACRun, stats: dict[str, list[float]], episodes: int, times
     row.update(run.episodes.row(run.names))
     row["episodes"] = episodes
     row.update({k: finite_or_none(float(np.mean(v))) for k, v in sorted(stats.items())})
+    if run.skills is not None:
+        for i, name in enumerate(run.names):
+            row.update({f"{k}/{name}": v for k, v in run.skills.distance_stats(i).items()})
     row["updates"] = run.updates
     row["replay_size"] = len(run.buffers[0])
     if refilled:

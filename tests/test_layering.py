@@ -20,7 +20,7 @@ LAYERS: list[tuple[str, tuple[str, ...]]] = [
     ("environments and graphs", ("mtnerve.envs", "mtnerve.graph")),
     ("config", ("mtnerve.models.config", "mtnerve.config")),
     ("models", ("mtnerve.models",)),
-    ("training algorithm", ("mtnerve.distributed", "mtnerve.ppo", "mtnerve.sac")),
+    ("training algorithm", ("mtnerve.distributed", "mtnerve.ppo", "mtnerve.sac", "mtnerve.diayn")),
     ("run state", ("mtnerve.checkpoint", "mtnerve.progress")),
     ("runs and loading", ("mtnerve.rundir", "mtnerve.train", "mtnerve.train_sac", "mtnerve.inference")),
     ("evaluation", ("mtnerve.evaluate", "mtnerve.robustness", "mtnerve.transfer")),

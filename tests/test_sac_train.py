@@ -110,7 +110,7 @@ def test_a_config_that_mixes_the_two_learners_keys_is_refused_naming_the_key():
         config_from_dict({"algo": "sac", "model": {"kind": "mlp"}, "ppo": {"lr": 1e-3}})
     with pytest.raises(ConfigError, match=r"sac\.batch_size: a setting of algo: sac, and this config trains algo: ppo"):
         config_from_dict({"sac": {"batch_size": 64}})
-    with pytest.raises(ConfigError, match=r"algo: must be one of \['ppo', 'sac'\]"):
+    with pytest.raises(ConfigError, match=r"algo: must be one of \['ppo', 'sac', 'diayn'\]"):
         config_from_dict({"algo": "td3"})
 
 

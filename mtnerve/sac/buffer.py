@@ -25,21 +25,29 @@ class ReplayBuffer:
     """``capacity`` transitions of a body with ``obs_dim`` observations and ``act_dim`` actions.
 
     Row ``i`` of every array is one transition; rows ``[0, len)`` are filled, and once the ring is full
-    ``pos`` is the next row to overwrite (the oldest one)."""
+    ``pos`` is the next row to overwrite (the oldest one). ``extras``: more float32 fields per row, by
+    name and width (DIAYN's skill and the discriminator's view of ``s′``), after :data:`FIELDS`."""
 
-    def __init__(self, capacity: int, obs_dim: int, act_dim: int) -> None:
+    def __init__(self, capacity: int, obs_dim: int, act_dim: int, extras: dict[str, int] | None = None) -> None:
         if capacity < 1:
             raise ValueError(f"a replay buffer needs a capacity of at least 1, not {capacity}")
         self.capacity, self.obs_dim, self.act_dim = int(capacity), int(obs_dim), int(act_dim)
+        extras = dict(extras or {})
+        clash = [k for k in extras if k in FIELDS or k in ("pos", "size", "capacity") or hasattr(self, k)]
+        if clash:
+            raise ValueError(f"ReplayBuffer: extra field names {clash} are taken")
+        self.fields: tuple[str, ...] = (*FIELDS, *extras)
         # Preallocated once: insertion is a copy into these, never a reallocation.
         self.obs = np.zeros((capacity, obs_dim), np.float32)
         self.action = np.zeros((capacity, act_dim), np.float32)
         self.reward = np.zeros(capacity, np.float32)
         self.next_obs = np.zeros((capacity, obs_dim), np.float32)
         self.terminated = np.zeros(capacity, np.float32)  # float: it multiplies the bootstrap term
+        for name, width in extras.items():
+            setattr(self, name, np.zeros((capacity, int(width)), np.float32))
         self.pos = 0  # the next row to write
         # Each field's shape per row, what add and load check against.
-        self.row_shapes: dict[str, tuple[int, ...]] = {name: getattr(self, name).shape[1:] for name in FIELDS}
+        self.row_shapes: dict[str, tuple[int, ...]] = {name: getattr(self, name).shape[1:] for name in self.fields}
         self.size = 0  # rows filled
 
     def __len__(self) -> int:
@@ -49,17 +57,23 @@ class ReplayBuffer:
     def nbytes(self) -> int:
         """Bytes of the filled rows: what :meth:`save` writes, less the ``.npz`` headers (a few hundred
         bytes). The preallocated arrays in memory take ``capacity / len`` times this."""
-        return sum(getattr(self, name)[: self.size].nbytes for name in FIELDS)
+        return sum(getattr(self, name)[: self.size].nbytes for name in self.fields)
 
     # ------------------------------------------------------------------ insertion and sampling
-    def add(self, obs, action, reward, next_obs, terminated) -> None:
+    def add(self, obs, action, reward, next_obs, terminated, **extras) -> None:
         """Append a batch of ``n`` transitions (one per env): ``obs (n, O)``, ``action (n, A)``,
         ``reward (n,)``, ``next_obs (n, O)``, ``terminated (n,)`` (bool or 0/1; 0 for a time-limit
-        truncation). Numpy arrays or CPU tensors. The ``n`` oldest rows are overwritten once full; a
-        batch longer than the capacity keeps only its last ``capacity`` rows."""
-        arrays = [np.asarray(x, dtype=np.float32) for x in (obs, action, reward, next_obs, terminated)]
+        truncation), and each extra field ``(n, width)`` by name. Numpy arrays or CPU tensors. The ``n``
+        oldest rows are overwritten once full; a batch longer than the capacity keeps only its last
+        ``capacity`` rows."""
+        if set(extras) != set(self.fields[len(FIELDS) :]):
+            raise ValueError(
+                f"ReplayBuffer.add: extra fields {sorted(extras)}, expected {list(self.fields[len(FIELDS) :])}"
+            )
+        given = (obs, action, reward, next_obs, terminated, *(extras[k] for k in self.fields[len(FIELDS) :]))
+        arrays = [np.asarray(x, dtype=np.float32) for x in given]
         n = arrays[0].shape[0] if arrays[0].ndim else 0
-        for name, x in zip(FIELDS, arrays):
+        for name, x in zip(self.fields, arrays):
             want = (n, *self.row_shapes[name])
             if x.shape != want:  # numpy would broadcast (O,) over (n, O) without a word
                 raise ValueError(f"ReplayBuffer.add: {name} has shape {x.shape}, expected {want}")
@@ -68,7 +82,7 @@ class ReplayBuffer:
             n = self.capacity
         # At most two slice copies: up to the end of the ring, then the rest from row 0.
         first = min(n, self.capacity - self.pos)
-        for name, x in zip(FIELDS, arrays):
+        for name, x in zip(self.fields, arrays):
             dest = getattr(self, name)
             dest[self.pos : self.pos + first] = x[:first]
             dest[: n - first] = x[first:]
@@ -80,18 +94,18 @@ class ReplayBuffer:
     ) -> dict[str, Tensor]:
         """``batch_size`` rows drawn uniformly with replacement from the filled ones, as float32 tensors
         keyed by :data:`FIELDS`: ``obs (B, O)``, ``action (B, A)``, ``reward (B,)``, ``next_obs (B, O)``,
-        ``terminated (B,)``; on ``device`` if given."""
+        ``terminated (B,)``, and the extra fields ``(B, width)``; on ``device`` if given."""
         if self.size == 0:
             raise ValueError("ReplayBuffer.sample: the buffer is empty")
         idx = rng.integers(0, self.size, size=batch_size)
         # Fancy indexing copies, so the tensors own their memory and later writes cannot reach them.
-        return {name: torch.from_numpy(getattr(self, name)[idx]).to(device) for name in FIELDS}
+        return {name: torch.from_numpy(getattr(self, name)[idx]).to(device) for name in self.fields}
 
     # ------------------------------------------------------------------ files
     def save(self, path: str | Path) -> None:
         """Write the filled rows, ``pos``, ``size`` and ``capacity`` to ``path`` as an uncompressed
         ``.npz``, atomically (:func:`mtnerve.files.atomic_write_bytes`): a kill leaves the old file."""
-        arrays = {name: getattr(self, name)[: self.size] for name in FIELDS}
+        arrays = {name: getattr(self, name)[: self.size] for name in self.fields}
         meta = {k: np.int64(v) for k, v in (("pos", self.pos), ("size", self.size), ("capacity", self.capacity))}
         atomic_write_bytes(Path(path), lambda f: np.savez(f, **arrays, **meta))
 
@@ -105,7 +119,7 @@ class ReplayBuffer:
         them kept."""
         path = Path(path)
         with np.load(path, allow_pickle=False) as f:
-            expected = set(FIELDS) | {"pos", "size", "capacity"}
+            expected = set(self.fields) | {"pos", "size", "capacity"}
             if set(f.files) != expected:
                 raise ValueError(
                     f"{path} is not a replay buffer file: it holds {sorted(f.files)}, expected {sorted(expected)}"
@@ -114,7 +128,7 @@ class ReplayBuffer:
             if not (0 <= size <= capacity and 0 <= pos < capacity and (size == capacity or pos == size)):
                 raise ValueError(f"{path}: inconsistent ring position pos={pos}, size={size}, capacity={capacity}")
             arrays = {}
-            for name in FIELDS:
+            for name in self.fields:
                 x = f[name]
                 want = (size, *self.row_shapes[name])
                 if x.dtype != np.float32 or x.shape != want:
@@ -132,7 +146,7 @@ class ReplayBuffer:
             keep = min(size, self.capacity)
             arrays = {k: v[size - keep :] for k, v in arrays.items()}
             pos_after = keep % self.capacity
-        for name in FIELDS:
+        for name in self.fields:
             getattr(self, name)[:keep] = arrays[name]
             getattr(self, name)[keep:] = 0.0
         self.pos, self.size = pos_after, keep

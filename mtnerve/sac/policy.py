@@ -30,6 +30,8 @@ class SACPolicy(Policy):
 
     def __init__(self, cfg: Config, morphologies: Sequence[Morphology]) -> None:
         super().__init__(morphologies)
+        # DIAYN's skill-conditioned actor: the skill's one-hot (K columns) after each body's observation.
+        self.skills = cfg.diayn.skills if cfg.algo == "diayn" else 0
         self.graph = cfg.model.kind != "mlp"
         if self.graph:
             self.net = build_model(cfg.model, self.morphologies)
@@ -37,7 +39,7 @@ class SACPolicy(Policy):
             self.per_task = tuple(f"net.{p}" for p in self.net.per_task)
         else:
             self.actors = nn.ModuleList(
-                [MLPActor(m.obs_dim, m.act_dim, tuple(cfg.sac.hidden)) for m in self.morphologies]
+                [MLPActor(m.obs_dim + self.skills, m.act_dim, tuple(cfg.sac.hidden)) for m in self.morphologies]
             )
             self.per_task = ("actors",)
 
@@ -52,8 +54,10 @@ class SACPolicy(Policy):
             task, m = self.resolve(b)
             if task is None:
                 raise ValueError(f"a SAC MLP actor cannot drive a body it was not built for ({m.name!r})")
-            if o.shape[-1] != m.obs_dim:
-                raise ValueError(f"observations of {m.name!r} must have {m.obs_dim} columns, got {tuple(o.shape)}")
+            if o.shape[-1] != m.obs_dim + self.skills:
+                with_skill = f" (its {m.obs_dim} and the skill's {self.skills})" if self.skills else ""
+                raise ValueError(f"observations of {m.name!r} must have {m.obs_dim + self.skills} columns{with_skill}, "
+                                 f"got {tuple(o.shape)}")  # fmt: skip
             mean, log_std = self.actors[task](o)
             means.append(mean)
             log_stds.append(log_std)

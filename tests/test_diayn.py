@@ -1,0 +1,140 @@
+"""DIAYN (``algo: diayn``): the pseudo-reward, skills held for an episode, the discriminator's prior, a
+skill-conditioned checkpoint through the CLI, and an exact resume after SIGKILL."""
+
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+
+from mtnerve.checkpoint import latest_checkpoint, load_checkpoint
+from mtnerve.cli import main
+from mtnerve.config import ConfigError, config_from_dict, save_config
+from mtnerve.diayn import prior_columns, pseudo_reward
+from mtnerve.envs.group import reset_tasks
+from mtnerve.inference import load_policy
+from mtnerve.train import train
+from mtnerve.train_sac import build_sac_run, env_step
+
+K = 4
+TOTAL = 600  # one body, two envs: 300 control steps, 6 rows of 50
+
+
+def diayn_config(*overrides: str):
+    return config_from_dict({
+        "algo": "diayn",
+        "model": {"kind": "mlp"},
+        "env": {"walkers": ["Hopper"], "envs_per_walker": 2},
+        "sac": {"learning_starts": 100, "batch_size": 32, "hidden": [16, 16], "steps_per_iteration": 50,
+                "buffer_size": 5000},
+        "diayn": {"skills": K, "hidden": [16, 16], "prior": "xvel_height"},
+        "train": {"total_steps": TOTAL, "checkpoint_every": 1, "keep_checkpoints": 1, "progress": False, "seed": 4},
+        "wandb": {"mode": "disabled"},
+    }, list(overrides))  # fmt: skip
+
+
+def rows(run):
+    out = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
+    return [{k: v for k, v in r.items() if not k.startswith("time/") and k != "sps"} for r in out]
+
+
+@pytest.fixture(scope="module")
+def whole(tmp_path_factory):
+    run = tmp_path_factory.mktemp("diayn") / "whole"
+    train(diayn_config(), run)
+    return run
+
+
+def test_the_pseudo_reward_is_log_q_of_the_skill_minus_log_of_its_prior():
+    logits = torch.tensor([[2.0, 0.0, -1.0, 0.5], [0.0, 0.0, 0.0, 0.0]])
+    z = torch.tensor([0, 3])
+    first = 2.0 - math.log(math.exp(2.0) + 1.0 + math.exp(-1.0) + math.exp(0.5))
+    expected = [first + math.log(4), math.log(0.25) + math.log(4)]  # the second at chance: 0
+    assert pseudo_reward(logits, z).tolist() == pytest.approx(expected)
+
+
+def test_a_skill_is_held_through_its_episode_and_drawn_anew_when_it_ends(tmp_path):
+    run = build_sac_run(diayn_config(), tmp_path)
+    reset_tasks(run.tasks, 0, 0)
+    for _ in range(300):  # random actions: the Hopper falls every few dozen steps
+        env_step(run, learning=False)
+    b = run.buffers[0]
+    skill = b.skill[: len(b), 0].reshape(-1, 2)  # rows: control step t, env j
+    ended = b.terminated[: len(b)].reshape(-1, 2)
+    one_hot = b.obs[: len(b), -K:].reshape(-1, 2, K).argmax(-1)
+    assert (one_hot == skill).all()  # what the actor saw is the stored skill
+    for j in range(2):
+        assert ended[:, j].sum() >= 3
+        same = skill[1:, j] == skill[:-1, j]
+        assert same[ended[:-1, j] == 0].all()  # no change inside an episode
+    redrawn = np.concatenate([skill[1:, j][ended[:-1, j] == 1] != skill[:-1, j][ended[:-1, j] == 1] for j in range(2)])
+    assert redrawn.any()  # a new draw after an end (the same skill again has chance 1/K)
+
+
+def test_the_xvel_height_prior_reads_the_torsos_forward_velocity_and_height():
+    env = gym.make("mtnerve/Walker-Hopper-v0")
+    obs, _ = env.reset(seed=0)
+    cols = prior_columns(env.unwrapped.morphology, "xvel_height")
+    for _ in range(5):
+        obs, *_ = env.step(env.action_space.sample())
+    data = env.unwrapped.data  # Hopper's root joints: rootx (slide), rootz (slide), rooty (hinge)
+    np.testing.assert_allclose(obs[cols], [data.qvel[0], data.qpos[1]], rtol=1e-6, atol=1e-7)
+    assert prior_columns(env.unwrapped.morphology, "obs") is None
+
+
+def test_a_diayn_run_logs_its_skills_and_every_skill_of_its_checkpoint_runs_through_the_cli(whole, capsys):
+    last = rows(whole)[-1]
+    assert {"log_q/Hopper", "disc_accuracy/Hopper", "entropy/Hopper", "skill_distance_max/Hopper"} <= set(last)
+    assert last["alpha/Hopper"] == pytest.approx(0.1)  # the fixed temperature
+    assert load_policy(whole).skills == K
+    for z in range(K):
+        assert main(["eval", "--checkpoint", str(whole), "--env", "mtnerve/Walker-Hopper-v0", "--skill", str(z),
+                     "--episodes", "1", "--max-steps", "20"]) == 0  # fmt: skip
+        assert f"skill {z} of {K}" in capsys.readouterr().out
+    assert main(["eval", "--checkpoint", str(whole), "--env", "mtnerve/Walker-Hopper-v0"]) == 2
+    assert "choose one with --skill Z" in capsys.readouterr().err
+    policy = load_policy(whole)
+    obs = np.zeros(policy.morphologies[0].obs_dim, np.float32)
+    a0, a1 = policy.act(obs, policy.morphologies[0], skill=0), policy.act(obs, policy.morphologies[0], skill=1)
+    assert a0.shape == (3,) and not np.allclose(a0, a1)
+
+
+def test_a_sigkilled_diayn_run_resumed_computes_what_the_uninterrupted_run_computes(whole, tmp_path):
+    save_config(diayn_config(), tmp_path / "diayn.yaml")
+    run = tmp_path / "run"
+    env = {**os.environ, "WANDB_MODE": "disabled"}
+    cmd = [sys.executable, "-m", "mtnerve", "train", "--config", str(tmp_path / "diayn.yaml"), "--run-dir", str(run)]
+    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 120
+    while proc.poll() is None and time.monotonic() < deadline:
+        ckpt = latest_checkpoint(run)
+        if ckpt is not None and ckpt.name >= "ckpt_0000003.pt":
+            break
+        time.sleep(0.02)
+    proc.send_signal(signal.SIGKILL)
+    proc.communicate()
+    assert load_checkpoint(run)["global_step"] < TOTAL, "the run finished before it could be killed"
+    train(diayn_config(), run, resume=True)
+    assert rows(run) == rows(whole)
+    a, b = load_checkpoint(run), load_checkpoint(whole)
+    assert all(torch.equal(a["policy"][k], b["policy"][k]) for k in b["policy"])
+    disc_a, disc_b = a["skills"]["discriminators"], b["skills"]["discriminators"]
+    assert all(torch.equal(disc_a[k], disc_b[k]) for k in disc_b)
+
+
+def test_diayn_takes_the_sac_section_and_its_own_and_refuses_ppos():
+    with pytest.raises(ConfigError, match=r"ppo\.lr: a setting of algo: ppo, and this config trains algo: diayn"):
+        config_from_dict({"algo": "diayn", "model": {"kind": "mlp"}, "ppo": {"lr": 1e-3}})
+    with pytest.raises(ConfigError, match=r"diayn\.skills: a setting of algo: diayn, and this config trains algo: sac"):
+        config_from_dict({"algo": "sac", "model": {"kind": "mlp"}, "diayn": {"skills": 5}})
+    with pytest.raises(ConfigError, match=r"diayn\.prior: must be one of"):
+        diayn_config("diayn.prior=xy")
+    d = diayn_config().to_dict()
+    assert d["algo"] == "diayn" and "sac" in d and d["diayn"]["skills"] == K and "ppo" not in d
