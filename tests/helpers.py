@@ -24,6 +24,9 @@ def small_model(kind: str) -> dict:
     """Small sizes for ``kind``: only the options its model reads (others would warn that they do nothing)."""
     if kind in MLP_KINDS:
         return {"kind": kind, "mlp_layers": [16, 16]}
+    if kind == "transformer":
+        return {"kind": kind, "hidden": 16, "attention_layers": 2, "attention_ff": 32, "value_layers": [16, 16],
+                "output_layers": [16]}  # fmt: skip
     return {"kind": kind, "hidden": 16, "propagation_steps": 1 if kind == "treenet" else 2, "value_layers": [16, 16],
             "output_layers": [16]}  # fmt: skip
 

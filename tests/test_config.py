@@ -45,7 +45,7 @@ def test_dotted_overrides_set_nested_values():
         ({"ppo": {"steps_per_env": 0}}, [], "ppo.steps_per_env"),
         ({"env": {"walkers": ["Hopper", "Centaur"]}}, [], "env.walkers[1]"),  # unknown walker
         ({"env": {"xml_files": ["/no/such/file.xml"]}}, [], "env.xml_files[0]"),
-        ({"model": {"kind": "transformer"}}, [], "model.kind"),
+        ({"model": {"kind": "perceiver"}}, [], "model.kind"),
         ({"model": {"hidden": "big"}}, [], "model.hidden"),
         ({}, ["model.hidden=0"], "model.hidden"),
         ({}, ["model.propagation_steps=-1"], "model.propagation_steps"),

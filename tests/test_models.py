@@ -39,6 +39,10 @@ VARIANTS = {
     "treenet_body_nodes": ModelConfig(kind="treenet", body_nodes=True),
     "role_embedding": ModelConfig(role_embedding=True, value="gnn"),
     "treenet_roles": ModelConfig(kind="treenet", role_embedding=True),
+    "transformer": ModelConfig(kind="transformer"),
+    "transformer_mix": ModelConfig(kind="transformer", attention_bias="mix", value="gnn"),
+    "transformer_pool": ModelConfig(kind="transformer", body_nodes=True, value="shared", value_readout="pool"),
+    "transformer_per_stem": ModelConfig(kind="transformer", output="per_stem", log_std="per_stem", role_embedding=True),
 }
 GNN_VARIANTS = [k for k, c in VARIANTS.items() if c.kind in ("nervenet", "treenet")]
 MLP_KINDS = ["mlp", "mlp_sharing", "mlp_aggregation"]
@@ -165,7 +169,7 @@ def _count(module) -> int:
     return sum(p.numel() for p in module.parameters())
 
 
-@pytest.mark.parametrize("name", ["nervenet", "treenet", "value_gnn", "attention"])
+@pytest.mark.parametrize("name", ["nervenet", "treenet", "value_gnn", "attention", "transformer", "transformer_mix"])
 def test_shared_parts_do_not_grow_with_the_number_of_bodies(name, train_bodies):
     one, _ = make(name, train_bodies[:1])
     three, _ = make(name, train_bodies)
@@ -177,7 +181,7 @@ def test_shared_parts_do_not_grow_with_the_number_of_bodies(name, train_bodies):
 
 
 # ---------------------------------------------------------------------- bodies it was not built for
-@pytest.mark.parametrize("name", ["nervenet", "treenet", "value_gnn", "attention"])
+@pytest.mark.parametrize("name", ["nervenet", "treenet", "value_gnn", "attention", "transformer", "transformer_mix"])
 def test_nervenet_drives_a_foreign_body_with_no_new_parameters(name, train_bodies):
     model, _ = make(name, train_bodies[:2])  # hopper + walker2d
     cheetah = Morphology.from_xml(ASSETS / "half_cheetah.xml")
@@ -254,7 +258,7 @@ def test_role_embedding_gives_each_joint_its_stems_row(train_bodies):
 
 def test_unknown_model_kind_is_a_clear_error(train_bodies):
     with pytest.raises(ValueError, match="kind"):
-        build_model(ModelConfig(kind="transformer"), train_bodies)
+        build_model(ModelConfig(kind="perceiver"), train_bodies)
 
 
 # ---------------------------------------------------------------------- relabeling invariance

@@ -8,11 +8,13 @@ from mtnerve.models.base import Body, Policy, PolicyOutput, gaussian_entropy, ga
 from mtnerve.models.config import MODEL_KINDS, ModelConfig
 from mtnerve.models.mlp import MLPAggregation, MLPPolicy, MLPSharing
 from mtnerve.models.nervenet import NerveNet, TreeNet
+from mtnerve.models.transformer import NodeTransformer
 from mtnerve.morphology import Morphology
 
 MODEL_CLASSES: dict[str, type[Policy]] = {
     "nervenet": NerveNet,
     "treenet": TreeNet,
+    "transformer": NodeTransformer,
     "mlp": MLPPolicy,
     "mlp_sharing": MLPSharing,
     "mlp_aggregation": MLPAggregation,
@@ -28,5 +30,6 @@ def build_model(cfg: ModelConfig, morphologies: Sequence[Morphology]) -> Policy:
 
 __all__ = [
     "Body", "MODEL_CLASSES", "MODEL_KINDS", "MLPAggregation", "MLPPolicy", "MLPSharing", "ModelConfig",
-    "NerveNet", "Policy", "PolicyOutput", "TreeNet", "build_model", "gaussian_entropy", "gaussian_log_prob",
+    "NerveNet", "NodeTransformer", "Policy", "PolicyOutput", "TreeNet", "build_model", "gaussian_entropy",
+    "gaussian_log_prob",
 ]  # fmt: skip

@@ -81,7 +81,44 @@ class EdgeAttention(nn.Module):
         return torch.tanh(out)
 
 
-class GraphNetwork(nn.Module):
+class NodeInputs(nn.Module):
+    """The per-node-type input models (features → initial state of size ``d``) and the joints' optional
+    role embedding: the part of a graph policy's network that turns node features into node states,
+    shared by :class:`GraphNetwork` and the transformer's network (``mtnerve/models/transformer.py``).
+
+    A subclass calls :meth:`_build_inputs` from its ``__init__`` (the modules become its own
+    attributes, ``input`` and ``role``, so parameter names do not depend on who built them)."""
+
+    def _build_inputs(
+        self, cfg: ModelConfig, node_types: Sequence[str], roles: int, features: dict[str, int] | None
+    ) -> None:
+        d = cfg.hidden
+        # With ``roles`` (the number of joint kinds), a joint's initial state is its input model's output
+        # (d - d/2 wide) beside a learned embedding of its kind (d/2): the original NerveNet's node embedding.
+        self.role_width = d // 2 if roles and "joint" in node_types else 0
+        widths = {t: d - (self.role_width if t == "joint" else 0) for t in node_types}
+        # Input widths: each node type's feature count (NODE_FEATURES, or the bodies' vocabulary given).
+        fin = {t: len(names) for t, names in NODE_FEATURES.items()} | (features or {})
+        self.input = nn.ModuleDict(
+            {t: mlp(fin[t], cfg.input_layers, widths[t], out_activation=True) for t in node_types}
+        )
+        if self.role_width:
+            # Each column scaled to unit norm over the kinds, as the original initialises its embedding table.
+            table = torch.randn(roles, self.role_width)
+            self.role = nn.Parameter(table / table.norm(dim=0, keepdim=True))
+
+    def initial_states(self, x: dict[str, Tensor], roles: Tensor | None = None) -> dict[str, Tensor]:
+        """x ``{type: (N_t, F_t)}`` → initial states ``{type: (N_t, d)}`` of the types with an input model
+        (float32 even under an outer autocast). roles: ``(N_joint,)`` each joint row's kind, when built with roles."""
+        h = {t: self.input[t](x[t]).float() for t in self.input}
+        if self.role_width:
+            if roles is None:
+                raise ValueError(f"this {type(self).__name__} embeds joint kinds: give each joint row's kind (roles)")
+            h["joint"] = torch.cat([h["joint"], self.role.index_select(0, roles)], dim=-1)
+        return h
+
+
+class GraphNetwork(NodeInputs):
     """Input models, T propagation steps and per-node-type updates over a :class:`GraphBatch`.
 
     ``forward(gb, x) → {type: (N_t, d)}`` final states of the node types in ``outputs``, for
@@ -136,19 +173,7 @@ class GraphNetwork(nn.Module):
         # (its tables; here autocast), so that both paths of a variant compute the same function; others stay float32.
         self.bf16_step = self.variant in fast.propagation.SUPPORTED
 
-        # With ``roles`` (the number of joint kinds), a joint's initial state is its input model's output
-        # (d - d/2 wide) beside a learned embedding of its kind (d/2): the original NerveNet's node embedding.
-        self.role_width = d // 2 if roles and "joint" in self.node_types else 0
-        widths = {t: d - (self.role_width if t == "joint" else 0) for t in self.node_types}
-        # Input widths: each node type's feature count (NODE_FEATURES, or the bodies' vocabulary given).
-        fin = {t: len(names) for t, names in NODE_FEATURES.items()} | (features or {})
-        self.input = nn.ModuleDict(
-            {t: mlp(fin[t], cfg.input_layers, widths[t], out_activation=True) for t in self.node_types}
-        )
-        if self.role_width:
-            # Each column scaled to unit norm over the kinds, as the original initialises its embedding table.
-            table = torch.randn(roles, self.role_width)
-            self.role = nn.Parameter(table / table.norm(dim=0, keepdim=True))
+        self._build_inputs(cfg, self.node_types, roles, features)
         if cfg.message == "attention":
             self.message = nn.ModuleDict({_key(et): EdgeAttention(d) for et in self.edge_types})
         elif self.linear_messages:
@@ -248,11 +273,7 @@ class GraphNetwork(nn.Module):
     def forward(self, gb: GraphBatch, x: dict[str, Tensor], roles: Tensor | None = None) -> dict[str, Tensor]:
         """x ``{type: (N_t, F_t)}`` → final states ``{type: (N_t, d)}`` of the ``outputs`` types.
         roles: ``(N_joint,)`` each joint row's kind, for a network built with ``roles``."""
-        h = {t: self.input[t](x[t]).float() for t in self.node_types}  # float32 even under an outer autocast
-        if self.role_width:
-            if roles is None:
-                raise ValueError("this GraphNetwork embeds joint kinds: give each joint row's kind (roles)")
-            h["joint"] = torch.cat([h["joint"], self.role.index_select(0, roles)], dim=-1)
+        h = self.initial_states(x, roles)
         step_params = [*self.message.parameters(), *self.update.parameters()]
         weights = self._fast_weights() if fast.propagation.supports(self.variant, [*h.values(), *step_params]) else None
         for step in range(self.steps):
@@ -395,7 +416,7 @@ class NerveNet(Policy):
 
         readout_types = tuple(node_types) if cfg.value_readout == "pool" else ("root",)
         policy_outputs = ("joint",) + (readout_types if cfg.value == "shared" else ())
-        self.policy_net = GraphNetwork(cfg, node_types, edge_types, steps, policy_outputs, roles, features)
+        self.policy_net = self._network(cfg, node_types, edge_types, steps, policy_outputs, roles, features)
         # Per joint: its action mean, and under log_std="state" its log std as a second output.
         outs = 2 if cfg.log_std == "state" else 1
         if cfg.output == "shared":
@@ -414,7 +435,7 @@ class NerveNet(Policy):
             )
         else:
             self.value_net = (
-                GraphNetwork(cfg, node_types, edge_types, steps, readout_types, roles, features)
+                self._network(cfg, node_types, edge_types, steps, readout_types, roles, features)
                 if cfg.value == "gnn"
                 else None
             )
@@ -422,6 +443,21 @@ class NerveNet(Policy):
 
     def _edge_types(self, node_types: Sequence[str]) -> tuple[EdgeType, ...]:
         return self._graph_morphology(self.morphologies[0]).edge_types
+
+    def _network(
+        self,
+        cfg: ModelConfig,
+        node_types: Sequence[str],
+        edge_types: Sequence[EdgeType],
+        steps: int,
+        outputs: Sequence[str],
+        roles: int,
+        features: dict[str, int],
+    ) -> nn.Module:
+        """The network from node features to final node states, ``forward(gb, x, roles) → {type: (N_t, d)}``
+        for the ``outputs`` types: the policy's and (value='gnn') the value's. A subclass replaces it to
+        change only how node states are computed (the transformer), keeping everything around it."""
+        return GraphNetwork(cfg, node_types, edge_types, steps, outputs, roles, features)
 
     # ------------------------------------------------------------------ bodies
     def _graph_morphology(self, m: Morphology) -> Morphology:
