@@ -5,6 +5,7 @@ mtnerve train --resume DIR [key=value ...]
 mtnerve train --config F --init-from CKPT   (fine-tune from another run's weights)
 torchrun --nproc_per_node=K -m mtnerve train --config F --run-dir DIR   (K data-parallel processes)
 mtnerve eval --checkpoint C (--env ID | --xml PATH) [--episodes N] [--seed S] [--mass-scale X] [--strength-scale Y]
+mtnerve skills --checkpoint RUN --env ID [--episodes N] --out DIR   (a DIAYN run's skills report)
 """
 
 from __future__ import annotations
@@ -141,11 +142,29 @@ def _add_eval(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=_run_eval)
 
 
+def _add_skills(sub: argparse._SubParsersAction) -> None:
+    from mtnerve.skills import add_arguments, run_skills
+
+    p = sub.add_parser(
+        "skills",
+        help="what each skill of a DIAYN run does, and whether its discriminator tells them apart",
+        description="Run every skill of a DIAYN checkpoint; write skills.csv, torso_x.png and skills.png.",
+    )
+    add_arguments(p)
+
+    def _run(args: argparse.Namespace) -> int:
+        with warnings_as_lines("skills"):
+            return run_skills(args)
+
+    p.set_defaults(func=_run)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="mtnerve", description="One shared graph policy for many robot bodies.")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     _add_train(sub)
     _add_eval(sub)
+    _add_skills(sub)
     return parser
 
 

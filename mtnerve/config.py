@@ -416,10 +416,11 @@ def _check_sac(cfg: Config, need) -> None:
     need(s.alpha > 0.0, "sac.alpha", f"must be positive, got {s.alpha}")
     need(s.steps_per_iteration > 0, "sac.steps_per_iteration", f"must be positive, got {s.steps_per_iteration}")
     # The actor: SAC's standard MLP (sac.hidden) per body, or a graph model whose output network gives
-    # each joint its mean and its log std. The MLP baselines that share layers have no such head yet.
-    need(cfg.model.kind in ("mlp", "nervenet", "treenet"), "model.kind",
-         f"algo: sac drives 'mlp' (SAC's ReLU MLP of sac.hidden per body), 'nervenet' or 'treenet', got "
-         f"{cfg.model.kind!r}")  # fmt: skip
+    # each joint its mean and its log std (NerveNet, TreeNet, the transformer). The MLP baselines that
+    # share layers have no such head yet.
+    need(cfg.model.kind in ("mlp", "nervenet", "treenet", "transformer"), "model.kind",
+         f"algo: sac drives 'mlp' (SAC's ReLU MLP of sac.hidden per body) or a graph model ('nervenet', "
+         f"'treenet', 'transformer'), got {cfg.model.kind!r}")  # fmt: skip
     need(cfg.model.kind == "mlp" or cfg.model.log_std == "state", "model.log_std",
          "a graph actor of algo: sac needs 'state' (its output network gives each joint its mean and its log std), "
          f"got {cfg.model.log_std!r}")  # fmt: skip
@@ -641,7 +642,7 @@ def _bf16_propagation(m: ModelConfig) -> bool:
     """Whether ``train.precision=bfloat16`` reaches this model: a graph model whose propagation variant the
     fused step lists (mtnerve/precision.py; the models decide the same way)."""
     variant = Variant(m.message, tuple(m.message_layers), m.aggregation, m.update)
-    return m.kind not in MLP_KINDS and variant in SUPPORTED
+    return m.kind in ("nervenet", "treenet") and variant in SUPPORTED  # the transformer runs in float32
 
 
 def config_from_dict(

@@ -5,7 +5,7 @@ code-free loader of :mod:`mtnerve.checkpoint` and returns a :class:`LoadedPolicy
 :meth:`LoadedPolicy.act` maps raw environment observations of any body to clipped actions. A body is
 matched to a training body by its structure (nodes, layout, dims; not its name or file), so a
 mass-scaled walker or the same MJCF under another path counts as the training body; anything else
-is an unseen body, which only the graph models (NerveNet, TreeNet) can drive.
+is an unseen body, which only the graph models (NerveNet, TreeNet, the transformer) can drive.
 """
 
 from __future__ import annotations
@@ -102,7 +102,7 @@ class LoadedPolicy:
             raise UnsupportedBodyError(
                 f"model kind {self.model_kind!r} cannot drive body {morphology.name!r} "
                 f"(obs {morphology.obs_dim}, act {morphology.act_dim}): it matches none of the bodies it was "
-                f"trained on [{trained}]; only graph models (nervenet, treenet) drive unseen bodies"
+                f"trained on [{trained}]; only the graph models (nervenet, treenet, transformer) drive unseen bodies"
             )
         else:
             body = morphology

@@ -138,3 +138,45 @@ def test_diayn_takes_the_sac_section_and_its_own_and_refuses_ppos():
         diayn_config("diayn.prior=xy")
     d = diayn_config().to_dict()
     assert d["algo"] == "diayn" and "sac" in d and d["diayn"]["skills"] == K and "ppo" not in d
+
+
+def test_the_skills_report_counts_the_discriminators_hits_as_a_hand_count_does(whole, tmp_path, capsys):
+    from mtnerve.skills import discriminator_of, headline, report
+
+    rows = report(whole, "mtnerve/Walker-Hopper-v0", tmp_path / "report", episodes=2, max_steps=25, pictures=False)
+    assert [r["skill"] for r in rows] == list(range(K))
+    # by hand: the same deterministic episodes, stepped here, and the discriminator's argmax counted
+    policy = load_policy(whole)
+    disc, columns = discriminator_of(load_checkpoint(whole), 0, policy)
+    env = gym.make("mtnerve/Walker-Hopper-v0", disable_env_checker=True)
+    morph = env.unwrapped.morphology
+    for z, row in enumerate(rows):
+        hits = steps = episode_hits = 0
+        for e in range(2):
+            obs, _ = env.reset(seed=e)
+            seen = []
+            for _ in range(25):
+                obs, _, terminated, truncated, _ = env.step(policy.act(obs, morph, skill=z))
+                seen.append(obs[columns])
+                if terminated or truncated:
+                    break
+            with torch.no_grad():
+                logits = disc(torch.tensor(np.stack(seen), dtype=torch.float32))
+            hits += int((logits.argmax(1) == z).sum())
+            steps += len(seen)
+            episode_hits += int(torch.log_softmax(logits, 1).sum(0).argmax() == z)
+        assert row["step_accuracy"] == pytest.approx(hits / steps)
+        assert row["episode_accuracy"] == pytest.approx(episode_hits / 2)
+    assert (tmp_path / "report" / "skills.csv").read_text().splitlines()[0].startswith("skill,episodes,distance")
+    accuracy = sum(r["episode_accuracy"] for r in rows) / K
+    assert headline(rows).startswith(f"skill_accuracy={accuracy:.3f} distance_range=")
+
+
+def test_the_skills_command_writes_its_pictures_and_ends_with_its_headline(whole, tmp_path, capsys):
+    out = tmp_path / "skills"
+    assert main(["skills", "--checkpoint", str(whole), "--env", "mtnerve/Walker-Hopper-v0", "--episodes", "1",
+                 "--max-steps", "8", "--out", str(out)]) == 0  # fmt: skip
+    assert capsys.readouterr().out.strip().splitlines()[-1].startswith("skill_accuracy=")
+    assert {p.name for p in out.iterdir()} == {"skills.csv", "torso_x.png", "skills.png"}
+    assert main(["skills", "--checkpoint", str(whole), "--env", "mtnerve/Walker-Wolf-v0", "--out", str(out)]) == 2
+    assert "mtnerve skills: error: model kind 'mlp' cannot drive body 'Wolf'" in capsys.readouterr().err

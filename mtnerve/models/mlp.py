@@ -48,7 +48,7 @@ class _MLPPolicy(Policy):
             if task is None:
                 raise ValueError(
                     f"model kind {self.kind!r} cannot drive a body it was not built for ({m.name!r}); "
-                    "use nervenet or treenet"
+                    "use nervenet, treenet or transformer"
                 )
             if o.shape[-1] != m.obs_dim:
                 raise ValueError(f"observations of {m.name!r} must have {m.obs_dim} columns, got {tuple(o.shape)}")
