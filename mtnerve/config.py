@@ -23,7 +23,6 @@ from typing import Any
 import yaml
 
 from mtnerve.assets import locate_xml, portable_path, resolve_asset, search_dirs
-from mtnerve.envs.group import task_names
 from mtnerve.envs.walker_env import WalkerEnv
 from mtnerve.fast.propagation import SUPPORTED, Variant
 from mtnerve.files import atomic_write_bytes
@@ -189,6 +188,10 @@ class EnvConfig:
     envs_per_walker: int = 2
     env_kwargs: dict[str, Any] = field(default_factory=dict)
     body_kwargs: dict[str, dict[str, Any]] = field(default_factory=dict)
+
+    def task_names(self) -> list[str]:
+        """The name of each task (body), in task order: the walkers, then the MJCF files' stems."""
+        return list(self.walkers) + [Path(x).stem for x in self.xml_files]
 
     def options(self, name: str) -> dict[str, Any]:
         """The environment options of the body ``name``: ``env_kwargs`` updated by its ``body_kwargs``."""
@@ -496,7 +499,7 @@ def _check_values(cfg: Config) -> None:
         error = body_name_error(w)  # names the walkers and the families (mtnerve.bodies)
         need(error is None, f"env.walkers[{i}]", str(error))
     need(len(set(e.walkers)) == len(e.walkers), "env.walkers", f"names a walker twice: {e.walkers}")
-    names = task_names(e)  # a walker's name or the file's stem: metrics and checkpoints' bodies are keyed by them
+    names = e.task_names()  # a walker's name or the file's stem: metrics and checkpoints' bodies are keyed by them
     for i, x in enumerate(e.xml_files):
         need(Path(x).is_file(), f"env.xml_files[{i}]", f"no such MJCF file {x!r}")
         j = len(e.walkers) + i

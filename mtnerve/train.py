@@ -35,7 +35,7 @@ from mtnerve.checkpoint import (
 )
 from mtnerve.config import Config, check_world, save_config
 from mtnerve.distributed import Comm, launched_world, resolve_device
-from mtnerve.envs.group import EnvStepper, Episode, TaskEnvs, build_tasks, observes_contacts, reset_tasks, task_names
+from mtnerve.envs.group import EnvStepper, Episode, TaskEnvs, build_tasks, observes_contacts, reset_tasks
 from mtnerve.inference import init_from_checkpoint
 from mtnerve.models import build_model
 from mtnerve.models.base import Policy
@@ -126,7 +126,7 @@ def build_run(cfg: Config, run_dir: Path, comm: Comm, device: torch.device, roll
             rollout_policy = build_model(cfg.model, morphs).to(rollout_device)
         rollout_policy.load_state_dict(policy.state_dict())
     return Run(
-        cfg, run_dir, comm, device, task_names(cfg.env), tasks, EnvStepper(tasks, cfg.train.env_threads), policy,
+        cfg, run_dir, comm, device, cfg.env.task_names(), tasks, EnvStepper(tasks, cfg.train.env_threads), policy,
         rollout_policy, rollout_device, updater, obs_norm, reward_scaler, buffer, EpisodeWindows(len(tasks)), m,
     )  # fmt: skip
 

@@ -47,7 +47,7 @@ from mtnerve.checkpoint import (
 from mtnerve.config import Config, save_config
 from mtnerve.diayn.skills import SkillLearner, prior_columns
 from mtnerve.distributed import SINGLE, launched_world
-from mtnerve.envs.group import EnvStepper, Episode, TaskEnvs, build_tasks, reset_tasks, task_names
+from mtnerve.envs.group import EnvStepper, Episode, TaskEnvs, build_tasks, reset_tasks
 from mtnerve.progress import bar_text, progress, summary_from_metrics
 from mtnerve.rundir import (
     EPISODE_WINDOW,
@@ -137,7 +137,7 @@ def build_sac_run(cfg: Config, run_dir: Path) -> SACRun:
               else [0] * len(morphs))]  # fmt: skip
     buffers = [ReplayBuffer(cfg.sac.buffer_size, m.obs_dim + k, m.act_dim, e) for m, e in zip(morphs, extras)]
     return SACRun(
-        cfg, run_dir, task_names(cfg.env), tasks, EnvStepper(tasks, cfg.train.env_threads), policy, learner,
+        cfg, run_dir, cfg.env.task_names(), tasks, EnvStepper(tasks, cfg.train.env_threads), policy, learner,
         buffers, EpisodeWindows(len(tasks)), np.random.default_rng([cfg.train.seed, 1]),
         np.random.default_rng([cfg.train.seed, 2]), skills,
     )  # fmt: skip

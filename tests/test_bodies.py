@@ -194,10 +194,10 @@ def test_unsupported_sizes_are_refused_naming_them():
 
 
 def test_a_config_names_family_bodies_like_walkers():
-    from mtnerve.envs.group import task_morphologies, task_names
+    from mtnerve.envs.group import task_morphologies
 
     cfg = config_from_dict({"env": {"walkers": ["Hopper", "Centipede-6", "Snake-3"]}})
-    assert task_names(cfg.env) == ["Hopper", "Centipede-6", "Snake-3"]
+    assert cfg.env.task_names() == ["Hopper", "Centipede-6", "Snake-3"]
     assert [(m.name, m.act_dim) for m in task_morphologies(cfg.env)] == [
         ("Hopper", 3),
         ("Centipede-6", 16),

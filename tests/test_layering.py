@@ -109,3 +109,24 @@ def test_the_check_sees_function_level_imports_and_skips_type_only_ones(tmp_path
         "def f():\n    from mtnerve.cli import main\n    import mtnerve.ppo.ppo\n"
     )
     assert imported_modules(source) == {"mtnerve.fast", "mtnerve.cli", "mtnerve.ppo.ppo"}
+
+
+def _all_imports(path: Path) -> set[str]:
+    """Like :func:`imported_modules`, the imports under ``if TYPE_CHECKING:`` included."""
+    out = set()
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.Import):
+            out |= {a.name for a in node.names if a.name.split(".")[0] == "mtnerve"}
+        elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module and node.module.startswith("mtnerve"):
+            subs = {f"{node.module}.{a.name}" for a in node.names} & MODULES.keys()
+            out |= subs or {node.module}
+    return out
+
+
+def test_no_two_modules_import_each_other_even_for_types_alone():
+    """A pair that imports each other (config ↔ envs.group, once) ties two layers into one: even a type-only
+    import back is a sign the lower module knows the higher one's shape."""
+    imports = {m: _all_imports(p) - {m, "mtnerve"} for m, p in MODULES.items() if m != "mtnerve"}
+    pairs = sorted({tuple(sorted((a, b))) for a, targets in imports.items() for b in targets
+                    if a in imports.get(b, set())})  # fmt: skip
+    assert not pairs, f"modules that import each other: {pairs}"

@@ -14,7 +14,6 @@ from __future__ import annotations
 from collections.abc import Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
-from pathlib import Path
 from typing import TYPE_CHECKING
 
 import gymnasium as gym
@@ -230,14 +229,9 @@ class EnvStepper:
 
 
 # ---------------------------------------------------------------------- environments from a config
-def task_names(env_cfg: EnvConfig) -> list[str]:
-    """The name of each task (body), in task order: the walkers, then the MJCF files' stems."""
-    return list(env_cfg.walkers) + [Path(x).stem for x in env_cfg.xml_files]
-
-
 def make_env_fn(env_cfg: EnvConfig, task: int, body_nodes: bool = False) -> Callable[[], gym.Env]:
     """A constructor of one environment of task ``task`` (the checker is off: it costs per step)."""
-    kwargs = dict(env_cfg.options(task_names(env_cfg)[task]), body_nodes=body_nodes)
+    kwargs = dict(env_cfg.options(env_cfg.task_names()[task]), body_nodes=body_nodes)
     if task < len(env_cfg.walkers):
         name = env_id(env_cfg.walkers[task])
     else:
@@ -249,7 +243,7 @@ def make_env_fn(env_cfg: EnvConfig, task: int, body_nodes: bool = False) -> Call
 def observes_contacts(env_cfg: EnvConfig) -> bool:
     """Whether the run's bodies observe their contacts (the env option ``contact_obs``): all of them or
     none, since the node features, a graph policy's input widths and the normaliser's statistics follow it."""
-    flags = {name: bool(env_cfg.options(name).get("contact_obs", False)) for name in task_names(env_cfg)}
+    flags = {name: bool(env_cfg.options(name).get("contact_obs", False)) for name in env_cfg.task_names()}
     if len(set(flags.values())) > 1:
         raise ValueError(f"env option contact_obs must be the same for every body of a run, got {flags}")
     return any(flags.values())
