@@ -59,8 +59,9 @@ METHODS = ("random", "mlpaa", "mlpp", "treenet", "nervenet")
 # Variants beside the paper's columns, evaluated only when named (``--method``): NerveNet and TreeNet with
 # the original's node embedding of each joint's kind (runs ``<prefix>-nervenet-roles``, ``-treenet-roles``),
 # and NerveNet with that embedding and each joint's contact forces, the original's node input in full
-# (``<prefix>-nervenet-contacts``).
-VARIANTS = ("nervenet_roles", "treenet_roles", "nervenet_contacts")
+# (``<prefix>-nervenet-contacts``); the transformer (``<prefix>-transformer``, and with the embedding
+# ``<prefix>-transformer-roles``: configs/campaigns/transfer_transformer.yaml).
+VARIANTS = ("nervenet_roles", "treenet_roles", "nervenet_contacts", "transformer_roles", "transformer")
 # The method whose cells fill each of the paper's columns, per family. On the Centipedes the graph models
 # carry the joint-role embedding: the pilot c6-nervenet-roles passed the rule written before its result
 # (docs/TRANSFER.md), so NerveNet and TreeNet alike were trained with it; the runs without it stay beside.
@@ -75,6 +76,8 @@ LABELS = {
     "nervenet_roles": "NerveNet (roles)",
     "treenet_roles": "TreeNet (roles)",
     "nervenet_contacts": "NerveNet (roles + contacts)",
+    "transformer_roles": "Transformer (roles)",
+    "transformer": "Transformer",
 }
 
 
