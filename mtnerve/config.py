@@ -146,8 +146,10 @@ class DIAYNConfig:
 
     skills: K, the number of skills; z is drawn uniformly for each episode and held through it.
     alpha: SAC's temperature, fixed (the paper's 0.1); ``sac.alpha`` and ``sac.learn_alpha`` are not read.
-    prior: what the discriminator q(z | s′) sees of a state: "obs" (the body's whole observation) or
-        "xvel_height" (the torso's forward velocity and height, for the planar walkers).
+    prior: what the discriminator q(z | s′) sees of a state: "obs" (the body's whole observation),
+        "xvel_height" (the torso's forward velocity and height, for the planar walkers) or "xy" (a
+        free-floating root's world x and y from the simulator's qpos, which the observation leaves out:
+        the paper's prior for Ant).
     hidden: hidden widths of the discriminator (a ReLU MLP per body).
     lr: Adam's learning rate of the discriminator.
     """
@@ -161,7 +163,7 @@ class DIAYNConfig:
 
 ALGOS = ("ppo", "sac", "diayn")
 SECTIONS = {"ppo": ("ppo",), "sac": ("sac",), "diayn": ("sac", "diayn")}  # each learner's own sections
-DIAYN_PRIORS = ("obs", "xvel_height")
+DIAYN_PRIORS = ("obs", "xvel_height", "xy")
 
 
 @dataclass

@@ -26,7 +26,7 @@ import numpy as np
 import torch
 
 from mtnerve.checkpoint import load_checkpoint
-from mtnerve.diayn.skills import Discriminator, prior_columns, skill_features
+from mtnerve.diayn.skills import XY, Discriminator, prior_columns, skill_features
 from mtnerve.inference import LoadedPolicy, load_policy
 
 
@@ -71,7 +71,7 @@ def discriminator_of(ckpt: dict, task: int, policy: LoadedPolicy) -> tuple[Discr
         raise ValueError(f"{ckpt.get('path', 'checkpoint')}: not a DIAYN run (algo: {cfg.algo}); it has no skills")
     morph = policy.morphologies[task]
     columns = prior_columns(morph, cfg.diayn.prior)
-    width = morph.obs_dim if columns is None else len(columns)
+    width = morph.obs_dim if columns is None else 2 if columns == XY else len(columns)
     every = Discriminator(width, cfg.diayn.skills, cfg.diayn.hidden)
     prefix = f"{task}."
     every.load_state_dict({k[len(prefix) :]: v for k, v in ckpt["skills"]["discriminators"].items()
@@ -85,7 +85,8 @@ def skill_episode(policy: LoadedPolicy, env, skill: int, seed: int, disc: Discri
     u = env.unwrapped
     morph, low, high = u.morphology, env.action_space.low, env.action_space.high
     obs, _ = env.reset(seed=seed)
-    xs, heights, states, total = [u.torso_x()], [u.torso_height()], [], 0.0
+    xs, heights, states, xy, total = [u.torso_x()], [u.torso_height()], [], [], 0.0
+    xy_cols = [morph.root_x_qpos, morph.root_x_qpos + 1] if columns == XY else None
     if on_frame is not None:
         on_frame(env, 0)
     while max_steps is None or len(states) < max_steps:
@@ -94,12 +95,14 @@ def skill_episode(policy: LoadedPolicy, env, skill: int, seed: int, disc: Discri
         xs.append(u.torso_x())
         heights.append(u.torso_height())
         states.append(obs)
+        if xy_cols is not None:
+            xy.append(u.data.qpos[xy_cols].copy())
         if on_frame is not None:
             on_frame(env, len(states))
         if terminated or truncated:
             break
     with torch.no_grad():
-        feats = torch.from_numpy(skill_features(np.stack(states), columns))
+        feats = torch.from_numpy(skill_features(np.stack(states), columns, np.stack(xy) if xy else None))
         log_q = torch.log_softmax(disc(feats), -1).numpy()
     return SkillEpisode(skill, seed, total, np.array(xs), np.array(heights), log_q, float(u.dt))
 

@@ -44,7 +44,7 @@ from mtnerve.checkpoint import (
     save_checkpoint,
     set_rng_state,
 )
-from mtnerve.config import Config, save_config
+from mtnerve.config import Config, ConfigError, save_config
 from mtnerve.diayn.skills import SkillLearner, prior_columns
 from mtnerve.distributed import SINGLE, launched_world
 from mtnerve.envs.group import EnvStepper, Episode, TaskEnvs, build_tasks, reset_tasks
@@ -131,8 +131,12 @@ def build_sac_run(cfg: Config, run_dir: Path) -> SACRun:
     skills = None
     if cfg.algo == "diayn":
         d = cfg.diayn
-        skills = SkillLearner(d.skills, [t.n for t in tasks], [prior_columns(m, d.prior) for m in morphs],
-                              [m.obs_dim for m in morphs], d.hidden, d.lr, cfg.train.seed)  # fmt: skip
+        try:
+            columns = [prior_columns(m, d.prior) for m in morphs]
+        except ValueError as exc:  # a prior the body cannot give (x-y of a planar walker): before the run dir
+            raise ConfigError(f"diayn.prior: {exc}") from None
+        skills = SkillLearner(d.skills, [t.n for t in tasks], columns, [m.obs_dim for m in morphs], d.hidden, d.lr,
+                              cfg.train.seed)  # fmt: skip
     extras = [{} if skills is None else {"skill": 1, "next_feat": w} for w in (skills.feature_widths() if skills
               else [0] * len(morphs))]  # fmt: skip
     buffers = [ReplayBuffer(cfg.sac.buffer_size, m.obs_dim + k, m.act_dim, e) for m, e in zip(morphs, extras)]
@@ -171,7 +175,7 @@ def env_step(run: SACRun, learning: bool) -> list[Episode]:
             next_obs[j] = last
         extras = {}
         if run.skills is not None:  # s′ under the transition's skill; the ended envs draw new ones after
-            extras = run.skills.extras(i, next_obs)
+            extras = run.skills.extras(i, next_obs, run.tasks[i].root_xy)
             next_obs = run.skills.condition(i, next_obs)
             run.skills.episodes_ended(i, sorted(final_obs), [ep.distance for ep in done])
         run.buffers[i].add(obs[i], actions[i], reward.astype(np.float32), next_obs, terminated.astype(np.float32),

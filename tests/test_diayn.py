@@ -8,6 +8,7 @@ import signal
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
@@ -135,7 +136,9 @@ def test_diayn_takes_the_sac_section_and_its_own_and_refuses_ppos():
     with pytest.raises(ConfigError, match=r"diayn\.skills: a setting of algo: diayn, and this config trains algo: sac"):
         config_from_dict({"algo": "sac", "model": {"kind": "mlp"}, "diayn": {"skills": 5}})
     with pytest.raises(ConfigError, match=r"diayn\.prior: must be one of"):
-        diayn_config("diayn.prior=xy")
+        diayn_config("diayn.prior=xz")
+    with pytest.raises(ConfigError, match="diayn.prior: prior 'xy' needs a free-floating root"):
+        train(diayn_config("diayn.prior=xy"), Path("/nonexistent/never-made"))
     d = diayn_config().to_dict()
     assert d["algo"] == "diayn" and "sac" in d and d["diayn"]["skills"] == K and "ppo" not in d
 
@@ -180,3 +183,33 @@ def test_the_skills_command_writes_its_pictures_and_ends_with_its_headline(whole
     assert {p.name for p in out.iterdir()} == {"skills.csv", "torso_x.png", "skills.png"}
     assert main(["skills", "--checkpoint", str(whole), "--env", "mtnerve/Walker-Wolf-v0", "--out", str(out)]) == 2
     assert "mtnerve skills: error: model kind 'mlp' cannot drive body 'Wolf'" in capsys.readouterr().err
+
+
+def test_the_xy_prior_reads_a_free_roots_x_and_y_from_qpos_at_the_last_state_before_a_reset():
+    """Batched (one MuJoCo batch, the state read in bulk) and one env at a time (each env's qpos before
+    its reset) give the same x-y after every step, resets included; where no episode ended it is the
+    simulator's qpos[0:2] (the free joint's position)."""
+    from mtnerve.envs.group import TaskEnvs, make_env_fn
+
+    cfg = config_from_dict({"env": {"walkers": ["Centipede-4"], "envs_per_walker": 3}})
+    both = [TaskEnvs([make_env_fn(cfg.env, 0)] * 3, batched=b) for b in (True, False)]
+    for t in both:
+        t.reset(seed=5)
+    rng = np.random.default_rng(0)
+    ends = 0
+    for _ in range(150):
+        a = rng.uniform(-1, 1, (3, both[0].morphology.act_dim))
+        out = [t.step(a, 0) for t in both]
+        np.testing.assert_array_equal(both[0].root_xy, both[1].root_xy)
+        ended = set(out[0][4])
+        ends += len(ended)
+        for j in set(range(3)) - ended:
+            np.testing.assert_array_equal(both[0].root_xy[j], both[0].batch.qpos[j, :2])
+    assert ends > 0  # some episodes ended (and reset) on the way
+    assert prior_columns(both[0].morphology, "xy") == "xy"
+    with pytest.raises(ValueError, match="prior 'xy' needs a free-floating root"):
+        prior_columns(load_policy_morphology_hopper(), "xy")
+
+
+def load_policy_morphology_hopper():
+    return gym.make("mtnerve/Walker-Hopper-v0").unwrapped.morphology

@@ -23,14 +23,22 @@ from torch import Tensor, nn
 
 from mtnerve.morphology import Morphology
 
+XY = "xy"  # the prior of a free-floating body: its root's world x and y, read from qpos, not the observation
 
-def prior_columns(morphology: Morphology, prior: str) -> list[int] | None:
-    """The observation columns the discriminator reads under ``prior``: ``None`` for "obs" (all of them),
-    the torso's forward velocity and height (root features ``vel_x``, ``z``) for "xvel_height"."""
+
+def prior_columns(morphology: Morphology, prior: str) -> list[int] | str | None:
+    """What the discriminator reads under ``prior``: ``None`` for "obs" (every observation column), the
+    columns of the torso's forward velocity and height (root features ``vel_x``, ``z``) for
+    "xvel_height", and :data:`XY` for "xy" (a free root's x and y, which the observation leaves out)."""
     if prior == "obs":
         return None
+    if prior == XY:
+        if morphology.root_kind != "free":
+            raise ValueError(f"prior 'xy' needs a free-floating root; {morphology.name!r}'s is {morphology.root_kind!r}"
+                             " (a planar walker's prior is 'xvel_height')")  # fmt: skip
+        return XY
     if prior != "xvel_height":
-        raise ValueError(f"unknown discriminator prior {prior!r}; the priors are 'obs' and 'xvel_height'")
+        raise ValueError(f"unknown discriminator prior {prior!r}; the priors are 'obs', 'xvel_height' and 'xy'")
     root = next(seg for seg in morphology.obs_layout if seg.node == 0)
     missing = [f for f in ("vel_x", "z") if f not in root.feature_names]
     if missing:
@@ -38,9 +46,16 @@ def prior_columns(morphology: Morphology, prior: str) -> list[int] | None:
     return [root.start + root.feature_names.index(f) for f in ("vel_x", "z")]
 
 
-def skill_features(obs: np.ndarray, columns: Sequence[int] | None) -> np.ndarray:
-    """What the discriminator sees of states ``obs (n, O)``: ``(n, F)``, float32."""
-    x = obs if columns is None else obs[:, list(columns)]
+def skill_features(
+    obs: np.ndarray, columns: Sequence[int] | str | None, root_xy: np.ndarray | None = None
+) -> np.ndarray:
+    """What the discriminator sees of states ``obs (n, O)`` (with ``root_xy (n, 2)`` under the x-y prior): ``(n, F)``."""
+    if columns == XY:
+        if root_xy is None:
+            raise ValueError("the x-y prior reads the root's x and y: give root_xy")
+        x = root_xy
+    else:
+        x = obs if columns is None else obs[:, list(columns)]
     return np.ascontiguousarray(x, dtype=np.float32)
 
 
@@ -89,7 +104,7 @@ class SkillLearner:
         self.columns = list(columns)
         self.rng = np.random.default_rng([seed, 3])
         self.z = [self.rng.integers(0, skills, n) for n in envs]  # each env's skill, held for its episode
-        widths = [d if c is None else len(c) for d, c in zip(obs_dims, self.columns)]
+        widths = [d if c is None else 2 if c == XY else len(c) for d, c in zip(obs_dims, self.columns)]
         self.discriminators = nn.ModuleList([Discriminator(w, skills, hidden) for w in widths])
         self.optimizer = make_adam(self.discriminators.parameters(), lr)
         self.distances: list[list[list[float]]] = [[[] for _ in range(skills)] for _ in envs]  # last 10 per skill
@@ -101,9 +116,10 @@ class SkillLearner:
         """Body ``i``'s observations ``(n, O)`` with each env's skill one-hot beside them: ``(n, O + K)``."""
         return np.concatenate([obs, one_hot(self.z[i], self.skills)], axis=1)
 
-    def extras(self, i: int, next_obs: np.ndarray) -> dict[str, np.ndarray]:
+    def extras(self, i: int, next_obs: np.ndarray, root_xy: np.ndarray | None = None) -> dict[str, np.ndarray]:
         """What the buffer keeps of a transition for DIAYN: its skill and the prior's view of ``s′``."""
-        return {"skill": self.z[i][:, None].astype(np.float32), "next_feat": skill_features(next_obs, self.columns[i])}
+        feats = skill_features(next_obs, self.columns[i], root_xy)
+        return {"skill": self.z[i][:, None].astype(np.float32), "next_feat": feats}
 
     def episodes_ended(self, i: int, envs: Sequence[int], distances: Sequence[float]) -> None:
         """Record the ended episodes' distances under their skills, then draw each of those envs a new skill."""

@@ -110,6 +110,9 @@ class WalkerBatch:
         self.alive_bonus, self.ctrl_cost_weight = first.alive_bonus, first.ctrl_cost_weight
         self.reset_noise, self.reset_noise_kind = first.reset_noise, first.reset_noise_kind
         self.x_col, self.x_sign = m.root_x_qpos, m.root_x_sign
+        # A free root's x and y in qpos: each step's last state, read before an ended episode resets.
+        self.xy_cols = [m.root_x_qpos, m.root_x_qpos + 1] if m.root_kind == "free" else None
+        self.root_xy = np.zeros((self.n, 2))
         self.morphology = m
         self.init_qpos, self.init_qvel = first.init_qpos, first.init_qvel
         self._unhealthy = unhealthy_rows(first.termination, first.model, m.nodes[0].body_id, m.pitch_qpos)
@@ -189,6 +192,8 @@ class WalkerBatch:
                 [np.square(np.clip(f, -1.0, 1.0)).sum() for f in self.cfrc_ext]
             )
         distance = x_after - self.x_start
+        if self.xy_cols is not None:
+            self.root_xy[:] = self.qpos[:, self.xy_cols]
         self.obs[:] = self._observe()
 
         self.elapsed += 1

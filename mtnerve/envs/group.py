@@ -61,6 +61,10 @@ class TaskEnvs:
         )
         self.ep_return = np.zeros(self.n)
         self.ep_length = np.zeros(self.n, dtype=np.int64)
+        # A free root's world x and y after each step (an ended episode's last state), for DIAYN's x-y prior.
+        m = self.morphology
+        self.xy_cols = [m.root_x_qpos, m.root_x_qpos + 1] if m.root_kind == "free" else None
+        self.root_xy = self.batch.root_xy if self.batch is not None else np.zeros((self.n, 2))
 
     def reset(self, seed: int) -> np.ndarray:
         if self.batch is not None:
@@ -97,6 +101,8 @@ class TaskEnvs:
         Touches env ``j`` only, so different envs may step in different threads."""
         env = self.envs[j]
         obs, r, term, trunc, info = env.step(action)
+        if self.xy_cols is not None:  # before a reset moves the root
+            info = {**info, "root_xy": env.unwrapped.data.qpos[self.xy_cols].copy()}
         final = None
         if term or trunc:
             final = obs
@@ -112,6 +118,8 @@ class TaskEnvs:
         finished: list[Episode] = []
         for j, (obs, r, term, trunc, info, final) in enumerate(results):
             reward[j], terminated[j], truncated[j] = r, term, trunc
+            if "root_xy" in info:
+                self.root_xy[j] = info["root_xy"]
             self.ep_return[j] += r
             self.ep_length[j] += 1
             if final is not None:
