@@ -454,9 +454,6 @@ def _check_values(cfg: Config) -> None:
         need(d.prior in DIAYN_PRIORS, "diayn.prior", f"must be one of {list(DIAYN_PRIORS)}, got {d.prior!r}")
         need(bool(d.hidden) and all(h > 0 for h in d.hidden), "diayn.hidden", f"needs positive widths, got {d.hidden}")
         need(d.lr > 0.0, "diayn.lr", f"must be positive, got {d.lr}")
-        need(cfg.model.kind == "mlp", "model.kind",
-             f"algo: diayn drives model.kind 'mlp' (SAC's MLP with the skill's one-hot beside the observation) "
-             f"so far, got {cfg.model.kind!r}")  # fmt: skip
     if cfg.algo == "ppo":
         need(m.log_std != "state", "model.log_std",
              "'state' is SAC's actor (algo: sac); PPO's log std is 'shared' or 'per_stem'")  # fmt: skip

@@ -108,7 +108,7 @@ class LoadedPolicy:
             body = morphology
             try:  # a model can still refuse a body, e.g. per-stem heads for a joint stem never seen
                 with torch.inference_mode():
-                    self.policy([torch.zeros(1, morphology.obs_dim)], [body], with_value=False)
+                    self.policy([torch.zeros(1, morphology.obs_dim + self.skills)], [body], with_value=False)
             except (ValueError, KeyError, RuntimeError, IndexError) as exc:
                 raise UnsupportedBodyError(
                     f"model kind {self.model_kind!r} cannot drive body {morphology.name!r}: {exc}"

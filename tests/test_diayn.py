@@ -213,3 +213,41 @@ def test_the_xy_prior_reads_a_free_roots_x_and_y_from_qpos_at_the_last_state_bef
 
 def load_policy_morphology_hopper():
     return gym.make("mtnerve/Walker-Hopper-v0").unwrapped.morphology
+
+
+def test_a_conditioned_graph_model_gives_the_code_to_every_joint_from_the_first_step():
+    """NerveNet's ``conditions``: the code is added to every node's initial state, so with one propagation
+    step every joint's action moves with it (root-only conditioning would reach only the root's children)."""
+    from mtnerve.models import ModelConfig, build_model
+
+    wolf = gym.make("mtnerve/Walker-Wolf-v0").unwrapped.morphology
+    torch.manual_seed(0)
+    net = build_model(ModelConfig(hidden=16, propagation_steps=1, output_layers=[16]), [wolf], conditions=3)
+    with torch.no_grad():
+        for p in net.action_head.parameters():  # away from the tiny output init, so every joint reads its state
+            p.normal_()
+    obs = torch.randn(2, wolf.obs_dim)
+    codes = [torch.eye(3)[[0, 0]], torch.eye(3)[[1, 1]]]
+    with torch.no_grad():
+        a, b = (net([obs], [0], with_value=False, condition=[c]).mean[0] for c in codes)
+    assert (a - b).abs().min() > 0  # every joint of every sample
+    with pytest.raises(ValueError, match="takes a condition with every sample"):
+        net([obs], [0], with_value=False)
+
+
+def test_one_skill_conditioned_graph_policy_over_two_bodies_runs_each_skill_on_a_body_it_never_saw(tmp_path, capsys):
+    cfg = diayn_config("env.walkers=[Hopper,Wolf]", "env.envs_per_walker=1", "model.kind=nervenet",
+                       "model.log_std=state", "model.hidden=16", "model.propagation_steps=2")  # fmt: skip
+    run = tmp_path / "graph"
+    train(cfg, run)
+    last = rows(run)[-1]
+    assert {"disc_accuracy/Hopper", "disc_accuracy/Wolf"} <= set(last)
+    policy = load_policy(run)
+    assert policy.skills == K and policy.supports_unseen_bodies
+    horse = gym.make("mtnerve/Walker-Horse-v0").unwrapped.morphology
+    obs = np.random.default_rng(0).normal(size=horse.obs_dim).astype(np.float32)
+    actions = [policy.act(obs, horse, skill=z) for z in range(K)]
+    assert all(not np.allclose(actions[0], a) for a in actions[1:])
+    assert main(["eval", "--checkpoint", str(run), "--env", "mtnerve/Walker-Horse-v0", "--skill", "2",
+                 "--episodes", "1", "--max-steps", "20"]) == 0  # fmt: skip
+    assert "skill 2 of 4" in capsys.readouterr().out

@@ -21,10 +21,13 @@ MODEL_CLASSES: dict[str, type[Policy]] = {
 }
 
 
-def build_model(cfg: ModelConfig, morphologies: Sequence[Morphology]) -> Policy:
-    """The model ``cfg.kind`` over the training bodies ``morphologies`` (task ``i`` = ``morphologies[i]``)."""
+def build_model(cfg: ModelConfig, morphologies: Sequence[Morphology], conditions: int = 0) -> Policy:
+    """The model ``cfg.kind`` over the training bodies ``morphologies`` (task ``i`` = ``morphologies[i]``);
+    ``conditions``: the width of a code given with every sample (graph models only: DIAYN's skill)."""
     if cfg.kind not in MODEL_CLASSES:
         raise ValueError(f"ModelConfig.kind must be one of {MODEL_KINDS}, got {cfg.kind!r}")
+    if conditions:
+        return MODEL_CLASSES[cfg.kind](cfg, list(morphologies), conditions=conditions)
     return MODEL_CLASSES[cfg.kind](cfg, list(morphologies))
 
 

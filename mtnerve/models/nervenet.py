@@ -107,14 +107,19 @@ class NodeInputs(nn.Module):
             table = torch.randn(roles, self.role_width)
             self.role = nn.Parameter(table / table.norm(dim=0, keepdim=True))
 
-    def initial_states(self, x: dict[str, Tensor], roles: Tensor | None = None) -> dict[str, Tensor]:
+    def initial_states(
+        self, x: dict[str, Tensor], roles: Tensor | None = None, offsets: dict[str, Tensor] | None = None
+    ) -> dict[str, Tensor]:
         """x ``{type: (N_t, F_t)}`` → initial states ``{type: (N_t, d)}`` of the types with an input model
-        (float32 even under an outer autocast). roles: ``(N_joint,)`` each joint row's kind, when built with roles."""
+        (float32 even under an outer autocast). roles: ``(N_joint,)`` each joint row's kind, when built with roles.
+        offsets: ``{type: (N_t, d)}`` added to the states (a conditioned policy's code of each node's sample)."""
         h = {t: self.input[t](x[t]).float() for t in self.input}
         if self.role_width:
             if roles is None:
                 raise ValueError(f"this {type(self).__name__} embeds joint kinds: give each joint row's kind (roles)")
             h["joint"] = torch.cat([h["joint"], self.role.index_select(0, roles)], dim=-1)
+        for t, offset in (offsets or {}).items():
+            h[t] = h[t] + offset
         return h
 
 
@@ -270,10 +275,17 @@ class GraphNetwork(NodeInputs):
         return spec
 
     # ------------------------------------------------------------------ forward
-    def forward(self, gb: GraphBatch, x: dict[str, Tensor], roles: Tensor | None = None) -> dict[str, Tensor]:
+    def forward(
+        self,
+        gb: GraphBatch,
+        x: dict[str, Tensor],
+        roles: Tensor | None = None,
+        offsets: dict[str, Tensor] | None = None,
+    ) -> dict[str, Tensor]:
         """x ``{type: (N_t, F_t)}`` → final states ``{type: (N_t, d)}`` of the ``outputs`` types.
-        roles: ``(N_joint,)`` each joint row's kind, for a network built with ``roles``."""
-        h = self.initial_states(x, roles)
+        roles: ``(N_joint,)`` each joint row's kind, for a network built with ``roles``; offsets: added
+        to the initial states (:meth:`NodeInputs.initial_states`)."""
+        h = self.initial_states(x, roles, offsets)
         step_params = [*self.message.parameters(), *self.update.parameters()]
         weights = self._fast_weights() if fast.propagation.supports(self.variant, [*h.values(), *step_params]) else None
         for step in range(self.steps):
@@ -389,7 +401,10 @@ class NerveNet(Policy):
     value_modules = ("value_mlps", "value_net", "value_readout")
     graph = "tree"
 
-    def __init__(self, cfg: ModelConfig, morphologies: Sequence[Morphology]) -> None:
+    def __init__(self, cfg: ModelConfig, morphologies: Sequence[Morphology], conditions: int = 0) -> None:
+        """``conditions``: the width of a code given with every sample (DIAYN's skill one-hot): a learned
+        linear map of it is added to the initial state of every node of that sample's graph, so every
+        joint sees it from the first step, however far from the root, and any body takes the same code."""
         super().__init__(morphologies)
         for name, allowed in MODEL_CHOICES.items():
             _check(name, getattr(cfg, name), allowed)
@@ -440,6 +455,7 @@ class NerveNet(Policy):
                 else None
             )
             self.value_readout = ValueReadout(cfg, node_types)
+        self.condition = nn.Linear(conditions, cfg.hidden, bias=False) if conditions else None
 
     def _edge_types(self, node_types: Sequence[str]) -> tuple[EdgeType, ...]:
         return self._graph_morphology(self.morphologies[0]).edge_types
@@ -532,14 +548,31 @@ class NerveNet(Policy):
         return out.squeeze(-1) if squeeze else out
 
     # ------------------------------------------------------------------ forward
-    def forward(self, obs: Sequence[Tensor], bodies: Sequence[Body], with_value: bool = True) -> PolicyOutput:
+    def forward(
+        self,
+        obs: Sequence[Tensor],
+        bodies: Sequence[Body],
+        with_value: bool = True,
+        condition: Sequence[Tensor] | None = None,
+    ) -> PolicyOutput:
         """obs[i] ``(k_i, obs_dim_i)`` of body ``bodies[i]`` → per group mean ``(k_i, A_i)``,
-        log std ``(A_i,)``, value ``(k_i,)`` (``None`` entries for unseen bodies under value='mlp')."""
+        log std ``(A_i,)``, value ``(k_i,)`` (``None`` entries for unseen bodies under value='mlp').
+        condition[i]: ``(k_i, conditions)``, each sample's code, for a model built with ``conditions``."""
         resolved = [self.resolve(b) for b in bodies]
         gmorphs = [self._graph_morphology(m) for _, m in resolved]
         device = obs[0].device if len(obs) else None  # the structure's tensors follow the observations'
         gb = self.cache.get([(g, o.shape[0]) for g, o in zip(gmorphs, obs)], device)
-        return self._forward_graph(gb, gb.node_features(obs), obs, resolved, with_value)
+        return self._forward_graph(gb, gb.node_features(obs), obs, resolved, with_value, self._offsets(gb, condition))
+
+    def _offsets(self, gb: GraphBatch, condition: Sequence[Tensor] | None) -> dict[str, Tensor] | None:
+        """Each node's share of its sample's code: ``{type: (N_t, d)}``, the code's map gathered by graph."""
+        if (condition is None) != (self.condition is None):
+            raise ValueError("this model takes a condition with every sample" if self.condition is not None
+                             else "this model was built without conditions: it takes none")  # fmt: skip
+        if condition is None:
+            return None
+        code = self.condition(torch.cat(list(condition)).float())  # (G, d), graphs in group order
+        return {t: code.index_select(0, gb.batch[t]) for t in self.policy_net.input}
 
     def joint_states(self, obs: Sequence[Tensor], bodies: Sequence[Body]) -> list[Tensor]:
         """obs[i] ``(k_i, obs_dim_i)`` (normalised) → the joints' final propagation states per group,
@@ -567,8 +600,8 @@ class NerveNet(Policy):
         x = {t: data[t].x for t in gb.node_types}
         return self._forward_graph(gb, x, obs, resolved, with_value)
 
-    def _forward_graph(self, gb, x, obs, resolved, with_value: bool) -> PolicyOutput:
-        h = self.policy_net(gb, x, self._joint_roles(gb))
+    def _forward_graph(self, gb, x, obs, resolved, with_value: bool, offsets=None) -> PolicyOutput:
+        h = self.policy_net(gb, x, self._joint_roles(gb), offsets)
         actions = self._actions(gb, h["joint"]).float()
         if self.cfg.log_std == "state":  # per sample: (k_i, A_i) log stds beside the means
             mean, log_std = gb.split_actions(actions[:, 0]), gb.split_actions(actions[:, 1])

@@ -219,10 +219,17 @@ class TransformerNetwork(NodeInputs):
             tokens = layer(tokens, mask)
         return self.norm(tokens)
 
-    def forward(self, gb: GraphBatch, x: dict[str, Tensor], roles: Tensor | None = None) -> dict[str, Tensor]:
+    def forward(
+        self,
+        gb: GraphBatch,
+        x: dict[str, Tensor],
+        roles: Tensor | None = None,
+        offsets: dict[str, Tensor] | None = None,
+    ) -> dict[str, Tensor]:
         """x ``{type: (N_t, F_t)}`` → final states ``{type: (N_t, d)}`` of the ``outputs`` types.
-        roles: ``(N_joint,)`` each joint row's kind, for a network built with ``roles``."""
-        h = self.initial_states(x, roles)
+        roles: ``(N_joint,)`` each joint row's kind, for a network built with ``roles``; offsets: added
+        to the initial states (a conditioned policy's code)."""
+        h = self.initial_states(x, roles, offsets)
         device = h[self.node_types[0]].device
         lays = [self.layout(g.morphology, device) for g in gb.bodies]
         if self.padded(gb, lays):

@@ -33,8 +33,8 @@ class SACPolicy(Policy):
         # DIAYN's skill-conditioned actor: the skill's one-hot (K columns) after each body's observation.
         self.skills = cfg.diayn.skills if cfg.algo == "diayn" else 0
         self.graph = cfg.model.kind != "mlp"
-        if self.graph:
-            self.net = build_model(cfg.model, self.morphologies)
+        if self.graph:  # a skill enters every node's initial state (NerveNet's ``conditions``)
+            self.net = build_model(cfg.model, self.morphologies, conditions=self.skills)
             self.supports_unseen_bodies = self.net.supports_unseen_bodies
             self.per_task = tuple(f"net.{p}" for p in self.net.per_task)
         else:
@@ -47,7 +47,13 @@ class SACPolicy(Policy):
         """obs[i] ``(k_i, O_i)`` → the pre-tanh mean ``(k_i, A_i)`` and the bounded log std ``(k_i, A_i)``
         (state-dependent, unlike the PPO models' ``(A_i,)``); ``value`` is None."""
         if self.graph:
-            out = self.net(obs, bodies, with_value=False)
+            if self.skills:  # the skill's one-hot after each body's own columns
+                cut = [o.shape[-1] - self.skills for o in obs]
+                condition = [o[:, c:] for o, c in zip(obs, cut)]
+                obs = [o[:, :c] for o, c in zip(obs, cut)]
+                out = self.net(obs, bodies, with_value=False, condition=condition)
+            else:
+                out = self.net(obs, bodies, with_value=False)
             return PolicyOutput(mean=out.mean, log_std=[clamp_log_std(s) for s in out.log_std], value=None)
         means, log_stds = [], []
         for o, b in zip(obs, bodies, strict=True):
