@@ -152,6 +152,10 @@ class DIAYNConfig:
         the paper's prior for Ant).
     hidden: hidden widths of the discriminator (a ReLU MLP per body).
     lr: Adam's learning rate of the discriminator.
+    finetune_skill: null, or a skill Z to fine-tune on the walker's own reward (the paper's §4.2): every
+        episode takes Z, SAC learns from the env's reward, the discriminator rests. Start such a run
+        from a DIAYN run's weights with ``--init-from``; it then acts with that policy from its first
+        step (``sac.learning_starts`` only delays the updates).
     """
 
     skills: int = 20
@@ -159,6 +163,7 @@ class DIAYNConfig:
     prior: str = "obs"
     hidden: list[int] = field(default_factory=lambda: [256, 256])
     lr: float = 3e-4
+    finetune_skill: int | None = None
 
 
 ALGOS = ("ppo", "sac", "diayn")
@@ -454,6 +459,8 @@ def _check_values(cfg: Config) -> None:
         need(d.prior in DIAYN_PRIORS, "diayn.prior", f"must be one of {list(DIAYN_PRIORS)}, got {d.prior!r}")
         need(bool(d.hidden) and all(h > 0 for h in d.hidden), "diayn.hidden", f"needs positive widths, got {d.hidden}")
         need(d.lr > 0.0, "diayn.lr", f"must be positive, got {d.lr}")
+        need(d.finetune_skill is None or 0 <= d.finetune_skill < d.skills, "diayn.finetune_skill",
+             f"must be a skill, 0..{d.skills - 1}, got {d.finetune_skill}")  # fmt: skip
     if cfg.algo == "ppo":
         need(m.log_std != "state", "model.log_std",
              "'state' is SAC's actor (algo: sac); PPO's log std is 'shared' or 'per_stem'")  # fmt: skip

@@ -160,6 +160,7 @@ def _row(z: int, eps: list[SkillEpisode]) -> dict:
         "return": float(np.mean([e.ret for e in eps])),
         "step_accuracy": sum(e.step_hits for e in eps) / steps if steps else math.nan,
         "episode_accuracy": sum(e.episode_guess == z for e in eps) / len(eps),
+        "steps": steps,  # env steps this skill's episodes took: what picking a skill by them costs
     }
 
 
@@ -243,6 +244,9 @@ def run_skills(args: argparse.Namespace) -> int:
         print(f"mtnerve skills: error: {exc}", file=sys.stderr)
         return 2
     print(table_text(rows))
+    best = max(rows, key=lambda r: r["return"])
+    print(f"best task return: skill {best['skill']} ({best['return']:.1f}), picked with "
+          f"{sum(r['steps'] for r in rows)} env steps over every skill's episodes")  # fmt: skip
     print(f"wrote {args.out / 'skills.csv'}" + ("" if args.no_pictures else ", torso_x.png, skills.png"))
     print(headline(rows))
     return 0

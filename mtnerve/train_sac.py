@@ -36,9 +36,11 @@ import numpy as np
 import torch
 
 from mtnerve.checkpoint import (
+    CheckpointError,
     body_records,
     check_compatible,
     latest_checkpoint,
+    load_checkpoint,
     load_policy_state,
     rng_state,
     save_checkpoint,
@@ -85,6 +87,7 @@ class SACRun:
     sample_rng: np.random.Generator  # the minibatches' rows
     explore_rng: np.random.Generator  # the uniform actions before learning starts
     skills: SkillLearner | None = None  # algo: diayn
+    warm: bool = False  # started from another run's weights: it acts with its policy from the first step
     iteration: int = 0
     global_step: int = 0
     update_debt: float = 0.0  # gradient steps owed (fractional when n · updates_per_step is not whole)
@@ -136,7 +139,7 @@ def build_sac_run(cfg: Config, run_dir: Path) -> SACRun:
         except ValueError as exc:  # a prior the body cannot give (x-y of a planar walker): before the run dir
             raise ConfigError(f"diayn.prior: {exc}") from None
         skills = SkillLearner(d.skills, [t.n for t in tasks], columns, [m.obs_dim for m in morphs], d.hidden, d.lr,
-                              cfg.train.seed)  # fmt: skip
+                              cfg.train.seed, fixed=d.finetune_skill)  # fmt: skip
     extras = [{} if skills is None else {"skill": 1, "next_feat": w} for w in (skills.feature_widths() if skills
               else [0] * len(morphs))]  # fmt: skip
     buffers = [ReplayBuffer(cfg.sac.buffer_size, m.obs_dim + k, m.act_dim, e) for m, e in zip(morphs, extras)]
@@ -189,7 +192,7 @@ def learn(run: SACRun, stats: dict[str, list[float]]) -> None:
     run.update_debt += run.envs * run.cfg.sac.updates_per_step
     while run.update_debt >= 1.0:
         batches = [buffer.sample(run.cfg.sac.batch_size, run.sample_rng) for buffer in run.buffers]
-        if run.skills is not None:  # DIAYN's reward in place of the task's; the discriminators' step
+        if run.skills is not None and run.skills.fixed is None:  # DIAYN's reward, the discriminators' step
             for name, out in zip(run.names, run.skills.relabel_and_learn(batches), strict=True):
                 for k, v in out.items():
                     stats[f"{k}/{name}"].append(v)
@@ -239,6 +242,7 @@ def save_sac_run(run: SACRun) -> Path:
         "sample_rng": run.sample_rng.bit_generator.state,
         "explore_rng": run.explore_rng.bit_generator.state,
         "update_debt": run.update_debt,
+        "warm": run.warm,
         "updates": run.updates,
         "replay_sizes": [len(b) for b in run.buffers],
         "skills": None if run.skills is None else run.skills.state_dict(),
@@ -265,6 +269,7 @@ def restore_sac_run(run: SACRun, ckpt: dict[str, Any]) -> bool:
     run.sample_rng.bit_generator.state = ckpt["sample_rng"]
     run.explore_rng.bit_generator.state = ckpt["explore_rng"]
     run.update_debt, run.updates = float(ckpt["update_debt"]), int(ckpt["updates"])
+    run.warm = bool(ckpt.get("warm", False))
     if run.skills is not None:
         run.skills.load_state_dict(ckpt["skills"])
     set_rng_state(ckpt["rng"])
@@ -287,6 +292,34 @@ def restore_sac_run(run: SACRun, ckpt: dict[str, Any]) -> bool:
             extras = {k: buffer.row_shapes[k][0] for k in buffer.fields[len(FIELDS) :]}
             run.buffers[i] = ReplayBuffer(buffer.capacity, buffer.obs_dim, buffer.act_dim, extras)
     return found
+
+
+def init_sac_run(run: SACRun, init_from: str | Path) -> str:
+    """Start ``run`` from another SAC or DIAYN run's weights (``--init-from``): its actor, its critics and
+    their targets, and a DIAYN run's discriminators; the optimisers, buffers and counters start fresh.
+    Fine-tuning a DIAYN skill on the walker's reward (``diayn.finetune_skill``) starts this way. The
+    checkpoint's learner, model, sizes and bodies must be this run's. Returns the checkpoint's path."""
+    ckpt = load_checkpoint(init_from)
+    where, saved, now = ckpt["path"], ckpt["config"], run.cfg.to_dict()
+    algo = saved.get("algo", "ppo")
+    if algo != run.cfg.algo:
+        raise CheckpointError(f"{where}: --init-from needs a run of algo: {run.cfg.algo}, this one is algo: {algo}")
+    keys = [("model", k) for k in sorted(set(saved["model"]) | set(now["model"]))] + [("sac", "hidden")]
+    keys += [("diayn", k) for k in ("skills", "prior", "hidden")] if run.cfg.algo == "diayn" else []
+    diff = [f"{a}.{b}: checkpoint {saved[a].get(b)!r} vs config {now[a].get(b)!r}" for a, b in keys
+            if saved[a].get(b) != now[a].get(b)]  # fmt: skip
+    names = [b["name"] for b in ckpt["bodies"]]
+    if names != run.names:
+        diff.append(f"bodies: checkpoint {names} vs config {run.names}")
+    if diff:
+        raise CheckpointError(f"{where}: --init-from needs the same actor, critics and bodies ({', '.join(diff)})")
+    load_policy_state(run.policy, ckpt)
+    run.learner.critics.load_state_dict(ckpt["learner"]["critics"])
+    run.learner.target_critics.load_state_dict(ckpt["learner"]["target_critics"])
+    if run.skills is not None:
+        run.skills.discriminators.load_state_dict(ckpt["skills"]["discriminators"])
+    run.warm = True
+    return where
 
 
 # ---------------------------------------------------------------------- the loop
@@ -316,8 +349,6 @@ def train_sac(
     init_from: str | Path | None = None,
 ) -> TrainResult:  # fmt: skip
     """Train (or, with ``resume``, continue) the SAC run in ``run_dir``; see the module docstring."""
-    if init_from is not None:
-        raise TrainingError("--init-from: algo: sac starts from its own initialisation so far")
     if launched_world() > 1:
         raise TrainingError("algo: sac runs in one process (torchrun's data parallelism is PPO's)")
     run_dir = Path(run_dir)
@@ -326,6 +357,9 @@ def train_sac(
     seed_everything(cfg.train.seed)
     run = build_sac_run(cfg, run_dir)
     reset_tasks(run.tasks, cfg.train.seed * 1_000_003, 0)
+    if ckpt is None and init_from is not None:  # before the run dir is made: a refused init leaves no run
+        print(f"initialised from {init_sac_run(run, init_from)}: the actor, the critics and their targets"
+              + (", the discriminators" if run.skills is not None else ""), file=sys.stderr)  # fmt: skip
     run_dir.mkdir(parents=True, exist_ok=True)
     metrics = MetricsLog(run_dir / "metrics.jsonl")
     refilled = 0
@@ -358,7 +392,7 @@ def train_sac(
                 if run.global_step >= run.total_steps:
                     break
                 t0 = time.perf_counter()
-                finished = env_step(run, learning=run.body_steps >= cfg.sac.learning_starts)
+                finished = env_step(run, learning=run.warm or run.body_steps >= cfg.sac.learning_starts)
                 run.global_step += run.num_envs
                 run.episodes.add(finished)
                 episodes += len(finished)

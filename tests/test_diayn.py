@@ -251,3 +251,33 @@ def test_one_skill_conditioned_graph_policy_over_two_bodies_runs_each_skill_on_a
     assert main(["eval", "--checkpoint", str(run), "--env", "mtnerve/Walker-Horse-v0", "--skill", "2",
                  "--episodes", "1", "--max-steps", "20"]) == 0  # fmt: skip
     assert "skill 2 of 4" in capsys.readouterr().out
+
+
+def test_a_skill_fine_tuned_on_the_walkers_reward_starts_from_the_diayn_run_and_keeps_its_skill(whole, tmp_path):
+    """``diayn.finetune_skill`` with ``--init-from``: the run starts from the DIAYN run's actor and critics,
+    every episode takes the one skill, the reward is the env's (no discriminator figures) and the
+    policy acts from the first step."""
+    from mtnerve.sac.buffer import ReplayBuffer
+
+    run = tmp_path / "ft"
+    cfg = diayn_config("diayn.finetune_skill=2", "train.total_steps=200", "sac.learning_starts=100000")
+    train(cfg, run, init_from=whole)  # no update yet (learning_starts): the weights are the source's
+    source, tuned = load_checkpoint(whole), load_checkpoint(run)
+    assert all(torch.equal(source["policy"][k], tuned["policy"][k]) for k in source["policy"])
+    assert all(torch.equal(source["learner"]["critics"][k], v) for k, v in tuned["learner"]["critics"].items())
+    assert tuned["warm"] is True
+    buffer = ReplayBuffer(5000, 11 + K, 3, {"skill": 1, "next_feat": 2})
+    buffer.load(next((run / "replay").glob("Hopper-*.npz")))
+    assert (buffer.skill[: len(buffer)] == 2).all() and len(buffer) == 200
+    assert (buffer.obs[: len(buffer), -K:].argmax(1) == 2).all()
+    # with updates: SAC learns from the env's reward, and the discriminators rest
+    learning = tmp_path / "ft-learning"
+    train(diayn_config("diayn.finetune_skill=2", "train.total_steps=300", "sac.learning_starts=50"), learning,
+          init_from=whole)  # fmt: skip
+    last = rows(learning)[-1]
+    assert last["updates"] > 0 and not any(k.startswith(("log_q/", "disc_accuracy/")) for k in last)
+    disc = load_checkpoint(learning)["skills"]["discriminators"]
+    assert all(torch.equal(source["skills"]["discriminators"][k], v) for k, v in disc.items())
+    with pytest.raises(Exception, match=r"--init-from needs the same actor, critics and bodies \(.*diayn.skills"):
+        train(diayn_config("diayn.skills=5", "diayn.finetune_skill=2"), tmp_path / "bad", init_from=whole)
+    assert not (tmp_path / "bad").exists()

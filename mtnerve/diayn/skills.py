@@ -94,16 +94,23 @@ class SkillLearner:
     """The DIAYN side of a run over one body or several: each env's current skill, each body's
     discriminator (and one Adam over them all), and the per-skill distances of finished episodes.
 
-    ``columns[i]``: the prior's observation columns of body ``i`` (:func:`prior_columns`)."""
+    ``columns[i]``: the prior's observation columns of body ``i`` (:func:`prior_columns`). ``fixed``: a
+    skill every episode takes (fine-tuning one skill on the task's reward): then nothing is drawn, the
+    reward is left as the env's and the discriminators rest."""
 
     def __init__(self, skills: int, envs: Sequence[int], columns: Sequence[list[int] | None],
-                 obs_dims: Sequence[int], hidden: Sequence[int], lr: float, seed: int) -> None:  # fmt: skip
+                 obs_dims: Sequence[int], hidden: Sequence[int], lr: float, seed: int,
+                 fixed: int | None = None) -> None:  # fmt: skip
         from mtnerve.sac.sac import make_adam
 
         self.skills = skills
+        self.fixed = fixed
         self.columns = list(columns)
         self.rng = np.random.default_rng([seed, 3])
-        self.z = [self.rng.integers(0, skills, n) for n in envs]  # each env's skill, held for its episode
+        if fixed is None:
+            self.z = [self.rng.integers(0, skills, n) for n in envs]  # each env's skill, held for its episode
+        else:
+            self.z = [np.full(n, fixed, dtype=np.int64) for n in envs]
         widths = [d if c is None else 2 if c == XY else len(c) for d, c in zip(obs_dims, self.columns)]
         self.discriminators = nn.ModuleList([Discriminator(w, skills, hidden) for w in widths])
         self.optimizer = make_adam(self.discriminators.parameters(), lr)
@@ -127,7 +134,7 @@ class SkillLearner:
             window = self.distances[i][int(self.z[i][j])]
             window.append(float(d))
             del window[:-10]
-        if len(envs):
+        if len(envs) and self.fixed is None:
             self.z[i][list(envs)] = self.rng.integers(0, self.skills, len(envs))
 
     def relabel_and_learn(self, batches: list[dict[str, Tensor]]) -> list[dict[str, float]]:
