@@ -437,7 +437,8 @@ def run_eval(args: argparse.Namespace) -> int:
         print(json.dumps(result.to_dict()))
     else:
         skill = f", skill {policy.skill} of {policy.skills}" if policy.skills else ""
-        print(f"checkpoint: {policy.path} (model {policy.model_kind}, step {policy.global_step}{skill})")
+        algo = f", algo {policy.config.algo}" if policy.config.algo != "ppo" else ""
+        print(f"checkpoint: {policy.path} (model {policy.model_kind}{algo}, step {policy.global_step}{skill})")
         print(result.summary())
     return 0
 

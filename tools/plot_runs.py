@@ -27,7 +27,10 @@ def read_run(run_dir: Path, metric: str) -> tuple[str, dict[str, tuple[list[int]
         raise FileNotFoundError(f"{run_dir}: no metrics.jsonl (not a run directory?)")
     kind = "?"
     if (run_dir / "config.yaml").is_file():
-        kind = (yaml.safe_load((run_dir / "config.yaml").read_text()) or {}).get("model", {}).get("kind", "?")
+        cfg = yaml.safe_load((run_dir / "config.yaml").read_text()) or {}
+        kind = cfg.get("model", {}).get("kind", "?")
+        if cfg.get("algo", "ppo") != "ppo":  # the learner too, where it is not PPO: "mlp, sac"
+            kind = f"{kind}, {cfg['algo']}"
     curves: dict[str, tuple[list[int], list[float]]] = {}
     prefix = f"{metric}/"
     for line in path.read_text().splitlines():
