@@ -287,7 +287,8 @@ class WandbConfig:
 
 @dataclass
 class Config:
-    """A run: the learner (``algo``: "ppo" or "sac") with its own section, the model, bodies and housekeeping."""
+    """A run: the learner (``algo``: "ppo", "sac" or "diayn") with its own sections, the model, bodies and
+    housekeeping."""
 
     algo: str = "ppo"
     model: ModelConfig = field(default_factory=ModelConfig)
