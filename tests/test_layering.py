@@ -23,7 +23,10 @@ LAYERS: list[tuple[str, tuple[str, ...]]] = [
     ("training algorithm", ("mtnerve.distributed", "mtnerve.ppo", "mtnerve.sac", "mtnerve.diayn")),
     ("run state", ("mtnerve.checkpoint", "mtnerve.progress")),
     ("runs and loading", ("mtnerve.rundir", "mtnerve.train", "mtnerve.train_sac", "mtnerve.inference")),
-    ("evaluation", ("mtnerve.evaluate", "mtnerve.robustness", "mtnerve.transfer", "mtnerve.skills")),
+    (
+        "evaluation",
+        ("mtnerve.evaluate", "mtnerve.robustness", "mtnerve.transfer", "mtnerve.skills", "mtnerve.skill_control"),
+    ),
     ("entry points", ("mtnerve.cli", "mtnerve.__main__", "mtnerve")),
 ]
 

@@ -41,6 +41,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--steps", type=int, default=300_000)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--save-every", type=int, default=20_000)
+    p.add_argument("--reach", type=float, metavar="X",
+                   help="train on the sparse task of mtnerve/skill_control.py instead: reach x = X m (1 on arrival)")  # fmt: skip
     args = p.parse_args(argv)
     from stable_baselines3 import SAC
     from stable_baselines3.common.callbacks import BaseCallback
@@ -51,8 +53,13 @@ def main(argv: list[str] | None = None) -> int:
     (run / "config.yaml").write_text(yaml.safe_dump({
         "model": {"kind": "sb3_sac"}, "env": {"walkers": [args.body], "envs_per_walker": 1},
         "train": {"total_steps": args.steps, "seed": args.seed},
+        **({"task": {"reach": args.reach}} if args.reach is not None else {}),
     }))  # fmt: skip
     env = gym.make(f"mtnerve/Walker-{args.body}-v0", disable_env_checker=True)
+    if args.reach is not None:
+        from mtnerve.skill_control import ReachX
+
+        env = ReachX(env, args.reach)
     model_file, replay_file = run / "sb3_model.zip", run / "sb3_replay.pkl"
     if model_file.is_file():
         model = SAC.load(model_file, env=env, device="cpu")
