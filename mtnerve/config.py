@@ -611,12 +611,12 @@ def apply_overrides(data: dict[str, Any], overrides: list[str]) -> dict[str, Any
 
 
 def _given_keys(data: dict[str, Any], cfg: Config) -> set[str]:
-    """The dotted keys of the ``ppo`` and ``train`` sections that a config file or override sets. A
+    """The dotted keys of the ``ppo``, ``train`` and ``sac`` sections that a config file or override sets. A
     section that holds every one of its keys is a resolved config (a run's ``config.yaml``, a
     checkpoint's), not something a person wrote: there only the values away from their defaults count,
     so a resume or an eval does not repeat warnings about keys nobody set."""
     given = set()
-    for section in ("ppo", "train"):
+    for section in ("ppo", "train", "sac"):
         raw = data.get(section) or {}
         names = [f.name for f in dataclasses.fields(getattr(cfg, section))]
         if set(names) <= set(raw):
@@ -640,6 +640,8 @@ def ignored_run_options(cfg: Config, given: set[str]) -> list[tuple[str, str]]:
         ("ppo.obs_clip", not p.norm_obs, "ppo.norm_obs=false (it clips normalised observations)"),
         ("ppo.reward_clip", not p.norm_reward, "ppo.norm_reward=false (it clips scaled rewards)"),
         ("ppo.task_weighting", cfg.env.num_tasks == 1, "one body (both weightings give the same loss)"),
+        *((f"sac.{k}", cfg.algo == "diayn", "algo: diayn (its temperature is diayn.alpha, fixed)")
+          for k in ("alpha", "learn_alpha", "target_entropy")),
         ("train.precision", t.precision == "bfloat16" and not _bf16_propagation(m),
          f"model.kind={m.kind!r}" + ("" if m.kind in MLP_KINDS else " and this propagation variant")
          + " (bfloat16 covers only the default graph propagation: one-Linear messages, mean or sum "

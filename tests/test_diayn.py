@@ -281,3 +281,8 @@ def test_a_skill_fine_tuned_on_the_walkers_reward_starts_from_the_diayn_run_and_
     with pytest.raises(Exception, match=r"--init-from needs the same actor, critics and bodies \(.*diayn.skills"):
         train(diayn_config("diayn.skills=5", "diayn.finetune_skill=2"), tmp_path / "bad", init_from=whole)
     assert not (tmp_path / "bad").exists()
+
+
+def test_sac_temperature_settings_warn_that_diayn_does_not_read_them():
+    with pytest.warns(UserWarning, match=r"sac.alpha has no effect with algo: diayn"):
+        config_from_dict({"algo": "diayn", "model": {"kind": "mlp"}, "sac": {"alpha": 0.2}})
