@@ -159,7 +159,7 @@ def check_compatible(ckpt: dict[str, Any], cfg: Config, bodies) -> None:
         raise CheckpointError(f"{where}: the checkpoint was written by algo: {saved.get('algo', 'ppo')}, "
                               f"the config trains algo: {cfg.algo}")  # fmt: skip
     fixed = [("env", "envs_per_walker")]
-    fixed += {"ppo": [("ppo", "norm_obs"), ("ppo", "norm_reward")], "sac": [("sac", "hidden")],
+    fixed += {"ppo": [("ppo", "norm_obs"), ("ppo", "norm_reward")], "sac": [("sac", "hidden"), ("sac", "critic")],
               "diayn": [("sac", "hidden"), ("diayn", "skills"), ("diayn", "prior"), ("diayn", "hidden")]}[cfg.algo]  # fmt: skip
     changed = [
         (f"{a}.{b}", saved.get(a, {}).get(b), now[a][b]) for a, b in fixed if saved.get(a, {}).get(b) != now[a][b]

@@ -122,6 +122,10 @@ class SACConfig:
         ``train.checkpoint_every`` counts them).
     save_buffer: write the replay buffers beside each checkpoint (``replay/``), so that ``--resume``
         continues exactly; without them a resume refills each buffer under the current policy.
+    critic: "mlp" (twin MLP Qs of ``hidden`` per body on the observation and the action, the default:
+        NerveNet's value is an MLP too, and a critic never judges an unseen body) or "graph" (twin graph
+        networks of the actor's model over every body, each joint's action an input of its node, a
+        pooled readout; graph actors only).
     """
 
     gamma: float = 0.99
@@ -137,6 +141,7 @@ class SACConfig:
     target_entropy: float | None = None
     steps_per_iteration: int = 1000
     save_buffer: bool = True
+    critic: str = "mlp"
 
 
 @dataclass
@@ -435,6 +440,9 @@ def _check_sac(cfg: Config, need) -> None:
     need(cfg.model.kind == "mlp" or cfg.model.log_std == "state", "model.log_std",
          "a graph actor of algo: sac needs 'state' (its output network gives each joint its mean and its log std), "
          f"got {cfg.model.log_std!r}")  # fmt: skip
+    need(s.critic in ("mlp", "graph"), "sac.critic", f"must be 'mlp' or 'graph', got {s.critic!r}")
+    need(s.critic == "mlp" or cfg.model.kind != "mlp", "sac.critic",
+         "'graph' is a graph model's critic: it needs a graph actor (model.kind nervenet, treenet or transformer)")  # fmt: skip
     need(t.precision == "float32", "train.precision", "algo: sac runs in float32")
     need(t.device in ("auto", "cpu") and t.rollout_device == "cpu", "train.device",
          "algo: sac runs on the CPU so far")  # fmt: skip

@@ -64,7 +64,7 @@ from mtnerve.rundir import (
     wandb_run,
 )
 from mtnerve.sac.buffer import FIELDS, ReplayBuffer
-from mtnerve.sac.policy import SACPolicy
+from mtnerve.sac.policy import GraphTwinQ, SACPolicy
 from mtnerve.sac.sac import SAC, SACHyper
 
 REPLAY_DIR = "replay"
@@ -130,7 +130,9 @@ def build_sac_run(cfg: Config, run_dir: Path) -> SACRun:
     policy = SACPolicy(cfg, morphs)
     k = policy.skills  # 0 unless DIAYN
     noise = torch.Generator().manual_seed(cfg.train.seed * 1_000_003)
-    learner = SAC([(m.obs_dim + k, m.act_dim) for m in morphs], hyper(cfg), generator=noise, actor=policy)
+    critics = GraphTwinQ(cfg, morphs, k) if cfg.sac.critic == "graph" else None
+    learner = SAC([(m.obs_dim + k, m.act_dim) for m in morphs], hyper(cfg), generator=noise, actor=policy,
+                  critics=critics)  # fmt: skip
     skills = None
     if cfg.algo == "diayn":
         d = cfg.diayn

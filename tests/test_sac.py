@@ -348,16 +348,16 @@ def test_a_two_body_update_steps_each_bodys_actor_critics_and_temperature_from_i
     only terminal steps gets a target with no bootstrap (its critic target is its reward alone)."""
     torch.manual_seed(0)
     sac = SAC([(3, 2), (4, 1)], SACHyper(hidden=(8,)), generator=torch.Generator().manual_seed(5))
-    before = [[p.detach().clone() for p in m.parameters()] for m in (*sac.actor.actors, *sac.critics)]
+    before = [[p.detach().clone() for p in m.parameters()] for m in (*sac.actor.actors, *sac.critics.twins)]
     alpha0 = sac.log_alpha.detach().clone()
     terminal = {**random_batch(4, 1, seed=2), "terminated": torch.ones(32)}
     with torch.no_grad():
-        q0 = sac.critics[1](terminal["obs"], terminal["action"])
+        q0 = sac.critics.twins[1](terminal["obs"], terminal["action"])
     r = terminal["reward"]
     expected = 0.5 * (q0[0] - r).pow(2).mean() + 0.5 * (q0[1] - r).pow(2).mean()
     out = sac.update([random_batch(3, 2, seed=1), terminal])
     assert len(out) == 2 and all(math.isfinite(v) for o in out for v in o.values())
-    after = [list(m.parameters()) for m in (*sac.actor.actors, *sac.critics)]
+    after = [list(m.parameters()) for m in (*sac.actor.actors, *sac.critics.twins)]
     for b, a in zip(before, after, strict=True):
         assert any(not torch.equal(x, y) for x, y in zip(b, a))
     assert (sac.log_alpha.detach() != alpha0).all()

@@ -140,3 +140,27 @@ def test_a_graph_actor_needs_its_state_dependent_log_std_and_ppo_refuses_one():
         sac_config("model.kind=nervenet")
     with pytest.raises(ConfigError, match=r"model\.log_std: 'state' is SAC's actor"):
         config_from_dict({"model": {"log_std": "state"}})
+
+
+def test_the_graph_critic_reads_each_joints_action_and_trains_with_a_graph_actor(tmp_path):
+    """``sac.critic: graph``: twin graph networks whose Q moves with every actuator's action (each action is
+    an input of its joint's node), differing twins, and a SAC run over two bodies that trains them."""
+    from mtnerve.envs.group import task_morphologies
+    from mtnerve.sac.policy import GraphTwinQ
+
+    graph = ["model.kind=nervenet", "model.log_std=state", "model.hidden=16", "model.propagation_steps=2"]
+    cfg = sac_config(*graph, "sac.critic=graph")
+    bodies = task_morphologies(cfg.env)
+    torch.manual_seed(0)
+    critic = GraphTwinQ(cfg, bodies)
+    obs = [torch.randn(3, m.obs_dim) for m in bodies]
+    action = [torch.zeros(3, m.act_dim, requires_grad=True) for m in bodies]
+    q = critic(obs, action)
+    assert [tuple(x.shape) for x in q] == [(2, 3), (2, 3)] and not torch.allclose(q[0][0], q[0][1])
+    sum(x.sum() for x in q).backward()
+    assert all((a.grad.abs() > 0).all() for a in action)  # every actuator of every sample
+    run = tmp_path / "graph-critic"
+    train(cfg, run)
+    assert rows(run)[-1]["updates"] > 0
+    with pytest.raises(ConfigError, match=r"sac\.critic: 'graph' is a graph model's critic"):
+        sac_config("sac.critic=graph")

@@ -75,4 +75,44 @@ def squash_to_range(u: Tensor, low: Tensor, high: Tensor) -> Tensor:
     return low + (torch.tanh(u) + 1.0) * 0.5 * (high - low)
 
 
-__all__ = ["SACPolicy", "squash_to_range"]
+__all__ = ["GraphTwinQ", "SACPolicy", "squash_to_range"]
+
+
+class GraphTwinQ(nn.Module):
+    """Twin Q critics as graph networks over every body (``sac.critic: graph``): each is the actor's kind
+    of graph model, with each joint's action an input of its node (a learned linear map of the action
+    added to the joint's initial state) and a pooled readout (the mean of every node type's final states,
+    through the value MLP) as its Q. Under DIAYN the skill enters every node as the actor's does.
+
+    The interface :class:`~mtnerve.sac.sac.SAC` calls: ``(obs list, action list) → [(2, B_i)]``."""
+
+    def __init__(self, cfg: Config, morphologies: Sequence[Morphology], skills: int = 0) -> None:
+        super().__init__()
+        import dataclasses
+
+        critic = dataclasses.replace(cfg.model, value="shared", value_readout="pool", log_std="shared")
+        self.skills = skills
+        self.nets = nn.ModuleList([build_model(critic, morphologies, conditions=skills) for _ in range(2)])
+        self.action_in = nn.ModuleList([nn.Linear(1, cfg.model.hidden) for _ in range(2)])
+
+    def forward(self, obs: Sequence[Tensor], action: Sequence[Tensor]) -> list[Tensor]:
+        bodies = list(range(len(obs)))
+        condition = None
+        if self.skills:  # the skill's one-hot after each body's own columns
+            condition = [o[:, o.shape[-1] - self.skills :] for o in obs]
+            obs = [o[:, : o.shape[-1] - self.skills] for o in obs]
+        flat_actions = torch.cat([a.reshape(-1) for a in action])
+        qs = []
+        for net, action_in in zip(self.nets, self.action_in):
+            resolved = [net.resolve(b) for b in bodies]
+            gmorphs = [net._graph_morphology(m) for _, m in resolved]
+            gb = net.cache.get([(g, o.shape[0]) for g, o in zip(gmorphs, obs)], obs[0].device)
+            x = gb.node_features(obs)
+            # each actuator's action on its joint's row (the inverse of GraphBatch.split_actions)
+            joint = torch.zeros(x["joint"].shape[0], dtype=flat_actions.dtype, device=flat_actions.device)
+            joint = joint.index_copy(0, gb.action_index, flat_actions)
+            offsets = {"joint": action_in(joint.unsqueeze(-1))}
+            for t, code in (net._offsets(gb, condition) or {}).items():
+                offsets[t] = offsets[t] + code if t in offsets else code
+            qs.append(net._forward_graph(gb, x, obs, resolved, True, offsets).value)
+        return [torch.stack([q1, q2]) for q1, q2 in zip(*qs, strict=True)]

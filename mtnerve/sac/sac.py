@@ -233,6 +233,7 @@ class SAC:
         device: torch.device | str = "cpu",
         generator: torch.Generator | None = None,
         actor: nn.Module | None = None,
+        critics: nn.Module | None = None,
     ) -> None:
         self.hyper = hyper = hyper if hyper is not None else SACHyper()
         self.dims = [(int(o), int(a)) for o, a in dims]
@@ -240,7 +241,9 @@ class SAC:
         self.device = torch.device(device)
         self.generator = generator
         self.actor = (actor if actor is not None else MLPActors(self.dims, hyper.hidden)).to(self.device)
-        self.critics = nn.ModuleList([TwinQ(o, a, hyper.hidden) for o, a in self.dims]).to(self.device)
+        # ``critics``: ``(obs list, action list) → [(2, B_i)]``, the twin Q values of every body; by default
+        # an MLP twin per body (:class:`BodyCritics`), or one graph network for all (mtnerve/sac/policy.py).
+        self.critics = (critics if critics is not None else BodyCritics(self.dims, hyper.hidden)).to(self.device)
         self.target_critics = copy.deepcopy(self.critics).requires_grad_(False)
         # Listed once for the Polyak step, which runs every update.
         self.critic_params = list(self.critics.parameters())
@@ -289,12 +292,10 @@ class SAC:
         # Critics. The targets read the actor on s′ and the target critics, and take no gradient.
         with torch.no_grad():
             next_action, next_log_prob = self._sample(next_obs)
-            targets = []
-            for i in self.bodies:
-                next_q = self.target_critics[i](next_obs[i], next_action[i])
-                targets.append(critic_target(reward[i], terminated[i], next_q[0], next_q[1], next_log_prob[i],
-                                             alpha[i], hyper.gamma))  # fmt: skip
-        qs = [self.critics[i](obs[i], action[i]) for i in self.bodies]
+            next_q = self.target_critics(next_obs, next_action)
+            targets = [critic_target(reward[i], terminated[i], next_q[i][0], next_q[i][1], next_log_prob[i],
+                                     alpha[i], hyper.gamma) for i in self.bodies]  # fmt: skip
+        qs = self.critics(obs, action)
         losses_q = [critic_loss(q[0], q[1], y) for q, y in zip(qs, targets)]
         self.critic_optimizer.zero_grad(set_to_none=True)
         (sum(losses_q) / n).backward()
@@ -306,7 +307,7 @@ class SAC:
         pi_action, log_prob = self._sample(obs)
         self.critics.requires_grad_(False)
         try:
-            q_pi = [self.critics[i](obs[i], pi_action[i]) for i in self.bodies]
+            q_pi = self.critics(obs, pi_action)
         finally:
             self.critics.requires_grad_(True)
         losses_pi = [actor_loss(lp, q[0], q[1], alpha[i]) for i, (lp, q) in enumerate(zip(log_prob, q_pi))]
@@ -368,3 +369,16 @@ class SAC:
             self.alpha_optimizer.load_state_dict(copy.deepcopy(state["alpha_optimizer"]))
         if self.generator is not None and state.get("generator") is not None:
             self.generator.set_state(state["generator"])
+
+
+# ---------------------------------------------------------------------- critics over every body
+class BodyCritics(nn.Module):
+    """Each body's :class:`TwinQ` on ``concat(obs, action)``, behind the interface :class:`SAC` calls:
+    ``(obs list, action list) → [(2, B_i)]``, one entry per body in task order."""
+
+    def __init__(self, dims: Sequence[tuple[int, int]], hidden: Sequence[int] = (256, 256)) -> None:
+        super().__init__()
+        self.twins = nn.ModuleList([TwinQ(o, a, hidden) for o, a in dims])
+
+    def forward(self, obs: Sequence[Tensor], action: Sequence[Tensor]) -> list[Tensor]:
+        return [q(o, a) for q, o, a in zip(self.twins, obs, action, strict=True)]
