@@ -161,9 +161,10 @@ def check_compatible(ckpt: dict[str, Any], cfg: Config, bodies) -> None:
     fixed = [("env", "envs_per_walker")]
     fixed += {"ppo": [("ppo", "norm_obs"), ("ppo", "norm_reward")], "sac": [("sac", "hidden"), ("sac", "critic")],
               "diayn": [("sac", "hidden"), ("diayn", "skills"), ("diayn", "prior"), ("diayn", "hidden")]}[cfg.algo]  # fmt: skip
-    changed = [
-        (f"{a}.{b}", saved.get(a, {}).get(b), now[a][b]) for a, b in fixed if saved.get(a, {}).get(b) != now[a][b]
-    ]
+    # A key the checkpoint lacks predates it: the run behaved as its default does.
+    defaults = asdict(Config())  # every section's defaults, whichever learner
+    old = {(a, b): saved.get(a, {}).get(b, defaults[a][b]) for a, b in fixed}
+    changed = [(f"{a}.{b}", old[a, b], now[a][b]) for a, b in fixed if old[a, b] != now[a][b]]
     if changed:
         pairs = ", ".join(f"{k}: checkpoint {x!r} vs config {y!r}" for k, x, y in changed)
         raise CheckpointError(

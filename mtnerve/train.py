@@ -8,7 +8,8 @@ every ``checkpoint_every`` iterations (and at the end) write a checkpoint. A run
 continues from its newest checkpoint and ends at the same total step count. The steps are named
 functions over one :class:`Run` (:func:`build_run`, :func:`restore`, :func:`iterate`,
 :func:`save_run`, …); started by torchrun, each process is one rank of a data-parallel run
-(``docs/scaling.md``).
+(``docs/scaling.md``). A config of ``algo: sac`` or ``algo: diayn`` is handed to :mod:`mtnerve.train_sac`,
+the off-policy loop on the same run machinery (:mod:`mtnerve.rundir`).
 """
 
 from __future__ import annotations
