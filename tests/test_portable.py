@@ -108,7 +108,8 @@ def _committed(*dirs: str) -> list[Path]:
     if not (REPO / ".git").exists():
         pytest.skip("not a git checkout")
     out = subprocess.run(["git", "ls-files", *dirs], cwd=REPO, capture_output=True, text=True, check=True).stdout
-    return [REPO / line for line in out.splitlines() if line]
+    # A run still training here replaces its committed checkpoint: what is gone from the tree is skipped.
+    return [REPO / line for line in out.splitlines() if line and (REPO / line).is_file()]
 
 
 def _strings(obj):
