@@ -85,3 +85,31 @@ def whole_and_resumed(cfg: Config, tmp_path: Path):
     for (name, a), b in zip(whole.policy.state_dict().items(), resumed.policy.state_dict().values()):
         assert torch.equal(a, b), name
     return whole, resumed
+
+
+def start_and_kill(cfg, tmp_path, after: str = "ckpt_0000003.pt", timeout: float = 120.0):
+    """Train ``cfg`` with ``mtnerve train`` in a subprocess, SIGKILL it once checkpoint ``after`` exists,
+    and return the run dir (what the SIGKILL resume tests of SAC and DIAYN start from)."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    from mtnerve.checkpoint import latest_checkpoint
+    from mtnerve.config import save_config
+
+    save_config(cfg, tmp_path / "killed.yaml")
+    run = tmp_path / "run"
+    cmd = [sys.executable, "-m", "mtnerve", "train", "--config", str(tmp_path / "killed.yaml"), "--run-dir", str(run)]
+    proc = subprocess.Popen(cmd, env={**os.environ, "WANDB_MODE": "disabled"}, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.PIPE, text=True)  # fmt: skip
+    deadline = time.monotonic() + timeout
+    while proc.poll() is None and time.monotonic() < deadline:
+        ckpt = latest_checkpoint(run)
+        if ckpt is not None and ckpt.name >= after:
+            break
+        time.sleep(0.02)
+    proc.send_signal(signal.SIGKILL)
+    proc.communicate()
+    return run

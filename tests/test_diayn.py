@@ -3,21 +3,17 @@ skill-conditioned checkpoint through the CLI, and an exact resume after SIGKILL.
 
 import json
 import math
-import os
-import signal
-import subprocess
-import sys
-import time
 from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
 import pytest
 import torch
+from helpers import start_and_kill
 
-from mtnerve.checkpoint import latest_checkpoint, load_checkpoint
+from mtnerve.checkpoint import load_checkpoint
 from mtnerve.cli import main
-from mtnerve.config import ConfigError, config_from_dict, save_config
+from mtnerve.config import ConfigError, config_from_dict
 from mtnerve.diayn import prior_columns, pseudo_reward
 from mtnerve.envs.group import reset_tasks
 from mtnerve.inference import load_policy
@@ -108,19 +104,7 @@ def test_a_diayn_run_logs_its_skills_and_every_skill_of_its_checkpoint_runs_thro
 
 
 def test_a_sigkilled_diayn_run_resumed_computes_what_the_uninterrupted_run_computes(whole, tmp_path):
-    save_config(diayn_config(), tmp_path / "diayn.yaml")
-    run = tmp_path / "run"
-    env = {**os.environ, "WANDB_MODE": "disabled"}
-    cmd = [sys.executable, "-m", "mtnerve", "train", "--config", str(tmp_path / "diayn.yaml"), "--run-dir", str(run)]
-    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
-    deadline = time.monotonic() + 120
-    while proc.poll() is None and time.monotonic() < deadline:
-        ckpt = latest_checkpoint(run)
-        if ckpt is not None and ckpt.name >= "ckpt_0000003.pt":
-            break
-        time.sleep(0.02)
-    proc.send_signal(signal.SIGKILL)
-    proc.communicate()
+    run = start_and_kill(diayn_config(), tmp_path)
     assert load_checkpoint(run)["global_step"] < TOTAL, "the run finished before it could be killed"
     train(diayn_config(), run, resume=True)
     assert rows(run) == rows(whole)

@@ -2,20 +2,16 @@
 without its replay buffers, ``mtnerve eval`` and ``load_policy``."""
 
 import json
-import os
-import signal
-import subprocess
-import sys
-import time
 from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
+from helpers import start_and_kill
 
-from mtnerve.checkpoint import latest_checkpoint, load_checkpoint
+from mtnerve.checkpoint import load_checkpoint
 from mtnerve.cli import main
-from mtnerve.config import ConfigError, config_from_dict, save_config
+from mtnerve.config import ConfigError, config_from_dict
 from mtnerve.inference import load_policy
 from mtnerve.train import train
 
@@ -58,19 +54,7 @@ def test_a_sac_run_learns_from_its_buffers_and_logs_each_bodys_figures(whole):
 
 
 def test_a_sigkilled_sac_run_resumed_computes_what_the_uninterrupted_run_computes(whole, tmp_path):
-    save_config(sac_config(), tmp_path / "sac.yaml")
-    run = tmp_path / "run"
-    env = {**os.environ, "WANDB_MODE": "disabled"}
-    cmd = [sys.executable, "-m", "mtnerve", "train", "--config", str(tmp_path / "sac.yaml"), "--run-dir", str(run)]
-    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
-    deadline = time.monotonic() + 120
-    while proc.poll() is None and time.monotonic() < deadline:
-        ckpt = latest_checkpoint(run)
-        if ckpt is not None and ckpt.name >= "ckpt_0000003.pt":
-            break
-        time.sleep(0.02)
-    proc.send_signal(signal.SIGKILL)
-    proc.communicate()
+    run = start_and_kill(sac_config(), tmp_path)
     assert load_checkpoint(run)["global_step"] < TOTAL, "the run finished before it could be killed"
     train(sac_config(), run, resume=True)
     assert rows(run) == rows(whole)
